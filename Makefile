@@ -1,0 +1,43 @@
+# Everyday verbs. Every target sets up .venv first (torch pinned to the CPU build, then the rest).
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+TORCH ?= torch==2.13.0
+PYTEST_ARGS ?= -m "not slow"
+
+.PHONY: install test test-all slow lint type check bench train clean
+
+$(BIN)/.installed: setup.cfg pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q $(TORCH)
+	$(BIN)/python -m pip install -q -e ".[test]"
+	touch $@
+
+install: $(BIN)/.installed
+
+test: install  ## the default suite (minutes on 2 cores)
+	$(BIN)/python -m pytest -n 2 $(PYTEST_ARGS)
+
+slow: install  ## slow learning checks only
+	$(BIN)/python -m pytest -m slow
+
+test-all: install
+	$(BIN)/python -m pytest -n 2
+
+lint: install
+	$(BIN)/ruff check sb3_rpmat envs tests benchmarks train.py evaluate.py
+
+type: install
+	$(BIN)/mypy
+
+check: lint type test
+
+bench: install  ## speed benchmarks: print tables, write benchmarks/results/*.json
+	$(BIN)/python benchmarks/env_throughput.py
+
+train: install  ## the main job: RPMAT on MA-MuJoCo Ant 8x1 with the default settings
+	$(BIN)/python train.py --env ant8x1
+
+clean:
+	rm -rf $(VENV) *.egg-info .pytest_cache .mypy_cache .ruff_cache
