@@ -1,0 +1,155 @@
+"""Multi-Agent MuJoCo (gymnasium-robotics ``mamujoco_v1``) factories.
+
+The partitions built into gymnasium-robotics are used as they are (Ant ``2x4``/``4x2``,
+HalfCheetah ``2x3``/``6x1``, ...). Partitions it lacks are built here from its own graph:
+Ant ``8x1`` is one joint per agent, taken from the ``4x2`` graph, so hips observe 29 values
+and ankles 32 with ``agent_obsk=1``; the state is the 105-dim Ant-v5 observation.
+All agents share the reward and end together; episodes truncate at 1000 steps.
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+from gymnasium_robotics.envs.multiagent_mujoco.mujoco_multi import MultiAgentMujocoEnv
+
+
+class _KeepObs(gymnasium.Wrapper):
+    """Keeps the single-agent observation that MaMuJoCo's ``step``/``reset`` compute and drop."""
+
+    def __init__(self, env: gymnasium.Env) -> None:
+        super().__init__(env)
+        self.last_obs: np.ndarray | None = None
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self.last_obs = obs
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        out = self.env.step(action)
+        self.last_obs = out[0]
+        return out
+
+
+class MaMuJoCoEnv(MultiAgentMujocoEnv):
+    """``MultiAgentMujocoEnv`` whose ``state()`` reuses the observation the step computed.
+
+    Upstream ``state()`` recomputes the single-agent observation (≈10 µs for Ant, a few per
+    cent of a step); here it is the same array, kept from the last ``step``/``reset``.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._keep = _KeepObs(self.single_agent_env)  # type: ignore[has-type]
+        self.single_agent_env = self._keep
+
+    def state(self) -> np.ndarray:
+        obs = self._keep.last_obs
+        if obs is None:  # before the first reset
+            return super().state()
+        return np.array(obs)
+
+
+def _one_joint_per_agent(scenario: str, base_conf: str) -> Callable[[], dict[str, Any]]:
+    """A factorization with one agent per joint, from a built-in partition's graph."""
+
+    def build() -> dict[str, Any]:
+        from gymnasium_robotics.envs.multiagent_mujoco.obsk import get_parts_and_edges
+
+        parts, edges, globals_ = get_parts_and_edges(scenario, base_conf)
+        return {
+            "partition": [(node,) for part in parts for node in part],
+            "edges": edges,
+            "globals": globals_,
+        }
+
+    return build
+
+
+# (scenario, agent_conf) -> builder of an ``agent_factorization``
+CUSTOM_PARTITIONS: dict[tuple[str, str], Callable[[], dict[str, Any]]] = {
+    ("Ant", "8x1"): _one_joint_per_agent("Ant", "4x2"),
+}
+
+
+def _check_mujoco_kwargs(scenario: str, kwargs: dict[str, Any]) -> None:
+    """Reject keywords the underlying Gymnasium MuJoCo env does not take, naming the accepted ones."""
+    if not kwargs:
+        return
+    from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
+    from gymnasium.envs.registration import load_env_creator
+
+    try:
+        creator = load_env_creator(str(gymnasium.spec(f"{scenario}-v5").entry_point))
+    except Exception:  # not a Gymnasium MuJoCo task (e.g. ManySegmentAnt): let MaMuJoCo decide
+        return
+    named = set()
+    for fn in (creator, MujocoEnv.__init__):
+        named |= {
+            p.name
+            for p in inspect.signature(fn).parameters.values()
+            if p.kind not in (inspect.Parameter.VAR_KEYWORD, inspect.Parameter.VAR_POSITIONAL)
+        }
+    named -= {"self", "model_path", "observation_space", "render_mode"}
+    named |= {"max_episode_steps"}  # taken by gymnasium.make
+    bad = sorted(set(kwargs) - named)
+    if bad:
+        accepted = ["agent_conf", "agent_obsk", "keep_state", "render_mode", "scenario"] + sorted(named)
+        raise TypeError(f"MaMuJoCo {scenario}: unexpected keyword argument(s) {bad}; accepted: {accepted}")
+
+
+def make_mamujoco(
+    scenario: str = "Ant",
+    agent_conf: str = "8x1",
+    agent_obsk: int = 1,
+    render_mode: str | None = None,
+    keep_state: bool = True,
+    **mujoco_kwargs: Any,
+) -> Any:
+    """Build a MaMuJoCo parallel env.
+
+    :param scenario: the Gymnasium MuJoCo task, e.g. ``"Ant"``, ``"HalfCheetah"``
+    :param agent_conf: partition, e.g. ``"8x1"``, ``"4x2"``, ``"6x1"``; custom ones are in
+        :data:`CUSTOM_PARTITIONS`
+    :param agent_obsk: observation depth: 0 = own joints, 1 = plus neighbouring joints, ...
+    :param render_mode: ``"rgb_array"``, ``"depth_array"``, ``"human"`` or ``None``
+        (headless rendering needs ``MUJOCO_GL=egl``)
+    :param keep_state: build :class:`MaMuJoCoEnv` (``state()`` reuses the step's observation);
+        ``False`` builds the upstream ``MultiAgentMujocoEnv`` (the benchmark's baseline)
+    :param mujoco_kwargs: passed to the Gymnasium MuJoCo env (e.g. ``ctrl_cost_weight``)
+    :return: a :class:`MaMuJoCoEnv` (PettingZoo ``ParallelEnv``) with ``state_space`` and
+        ``render_mode`` set
+    """
+    if isinstance(agent_obsk, bool) or not isinstance(agent_obsk, (int, np.integer)) or agent_obsk < 0:
+        raise ValueError(f"agent_obsk must be an integer >= 0, got {agent_obsk!r}.")
+    _check_mujoco_kwargs(scenario, mujoco_kwargs)
+    builder = CUSTOM_PARTITIONS.get((scenario, agent_conf))
+    factorization = builder() if builder is not None else None
+    try:
+        cls = MaMuJoCoEnv if keep_state else MultiAgentMujocoEnv
+        env = cls(
+            scenario,
+            agent_conf,
+            agent_obsk=int(agent_obsk),
+            agent_factorization=factorization,
+            render_mode=render_mode,
+            **mujoco_kwargs,
+        )
+    except Exception as exc:
+        if "UNKNOWN partitioning" in str(exc):
+            custom = sorted(c for s, c in CUSTOM_PARTITIONS if s == scenario)
+            raise ValueError(
+                f"MaMuJoCo {scenario}: unknown agent_conf {agent_conf!r} (custom ones here: {custom}; "
+                "built-in ones: see gymnasium_robotics' obsk.get_parts_and_edges)."
+            ) from exc
+        raise
+    state_dim = int(np.prod(env.single_agent_env.observation_space.shape or (0,)))
+    env.state_space = spaces.Box(-np.inf, np.inf, (state_dim,), dtype=np.float64)
+    env.render_mode = render_mode
+    return env
