@@ -1,0 +1,116 @@
+"""The role encoder (Eq 5-7): trajectory GRU, role prototypes and Gumbel-Softmax assignment.
+
+Each agent's recent observation history is summarised by a GRU into ``Z_traj``; ``d`` learnable
+role prototypes ``Z_Phi`` come out of an MLP; the role logits are ``L = Z_traj . Z_Phi^T`` and the
+role assignment vector is ``g = GumbelSoftmax(L, tau)`` (Eq 5).
+
+History: the policy is given a right-aligned window of the last ``H`` observations (the newest
+last) and how many of them belong to the current episode (``length``). The window is rotated so
+that the episode's part starts at position 0 and the GRU runs from a zero state: its output at
+``length - 1`` depends on nothing before the episode started, which is what restarts the history
+at episode boundaries. The same window can be rebuilt exactly from the rollout buffer, so
+training sees the role logits the rollout saw.
+
+Regularisers: ``L_distinct`` (Eq 6) pushes prototypes apart. The paper's negative squared
+distance is unbounded below, so here the prototypes are L2-normalised (distances lie in [0, 4]).
+``L_consist`` (Eq 7) is ``KL(P_{t-1} || P_t)`` between the role distributions at the last two
+positions of the window, for samples whose episode has at least two steps in it.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch as th
+import torch.nn.functional as F
+from torch import nn
+
+from sb3_rpmat.nn.encoder import mlp
+
+
+class RoleOutput(NamedTuple):
+    logits: th.Tensor  # (batch, n_agents, n_roles) role logits L at time t
+    prev_logits: th.Tensor  # (batch, n_agents, n_roles) at t-1 (meaningful where length >= 2)
+    length: th.Tensor  # (batch,) steps of the current episode inside the window
+
+
+def left_align(history: th.Tensor, length: th.Tensor) -> th.Tensor:
+    """Rotate right-aligned windows so that each episode's steps start at position 0.
+
+    :param history: ``(batch, H, ...)`` newest observation last
+    :param length: ``(batch,)`` in ``[1, H]``
+    :return: ``(batch, H, ...)`` with the last ``length`` steps moved to the front
+    """
+    batch, horizon = history.shape[:2]
+    positions = th.arange(horizon, device=history.device)
+    index = (positions.unsqueeze(0) + (horizon - length).unsqueeze(1)) % horizon  # (batch, H)
+    index = index.view(batch, horizon, *([1] * (history.dim() - 2))).expand_as(history)
+    return history.gather(1, index)
+
+
+class RoleEncoder(nn.Module):
+    """Trajectory encoder and role prototypes.
+
+    :param obs_dim: per-agent observation size
+    :param n_roles: number of role prototypes ``d``
+    :param hidden: GRU and prototype size
+    :param tau: Gumbel-Softmax temperature
+    """
+
+    def __init__(self, obs_dim: int, n_roles: int = 4, hidden: int = 64, tau: float = 1.0) -> None:
+        super().__init__()
+        if n_roles < 2:
+            raise ValueError(f"n_roles must be at least 2 (the distinct-role loss compares pairs), got {n_roles}")
+        if tau <= 0:
+            raise ValueError(f"gumbel temperature tau must be positive, got {tau}")
+        self.n_roles = n_roles
+        self.tau = tau
+        self.input = nn.Sequential(nn.LayerNorm(obs_dim), nn.Linear(obs_dim, hidden), nn.GELU())
+        self.gru = nn.GRU(hidden, hidden, batch_first=True)
+        self.prototype_seed = nn.Parameter(th.randn(n_roles, hidden))
+        self.prototype_mlp = mlp(hidden, hidden, hidden)
+
+    def prototypes(self) -> th.Tensor:
+        """Role prototypes ``Z_Phi``, unit length: ``(n_roles, hidden)``."""
+        return F.normalize(self.prototype_mlp(self.prototype_seed), dim=-1)
+
+    def forward(self, history: th.Tensor, length: th.Tensor) -> RoleOutput:
+        """:param history: ``(batch, H, n_agents, obs_dim)`` right-aligned, newest last.
+
+        :param length: ``(batch,)`` long, steps of the current episode in the window (1..H)
+        """
+        batch, horizon, n_agents, obs_dim = history.shape
+        length = length.clamp(1, horizon)
+        x = left_align(history, length)  # (batch, H, n_agents, obs_dim)
+        x = x.permute(0, 2, 1, 3).reshape(batch * n_agents, horizon, obs_dim)
+        out, _ = self.gru(self.input(x))  # (batch * n_agents, H, hidden); causal, zero start
+        last = length.repeat_interleave(n_agents) - 1  # (batch * n_agents,)
+        rows = th.arange(batch * n_agents, device=history.device)
+        z_now = out[rows, last]
+        z_prev = out[rows, (last - 1).clamp_min(0)]
+        protos = self.prototypes()
+        logits = (z_now @ protos.T).view(batch, n_agents, self.n_roles)  # L = Z_traj . Z_Phi^T
+        prev_logits = (z_prev @ protos.T).view(batch, n_agents, self.n_roles)
+        return RoleOutput(logits, prev_logits, length)
+
+    def assign(self, logits: th.Tensor, gumbel_noise: th.Tensor | None) -> th.Tensor:
+        """Role assignment vector ``g`` (Eq 5). ``gumbel_noise=None`` gives the noise-free softmax."""
+        if gumbel_noise is not None:
+            logits = logits + gumbel_noise
+        return th.softmax(logits / self.tau, dim=-1)
+
+    def distinct_loss(self) -> th.Tensor:
+        """Eq 6: minus the mean pairwise squared distance between (unit) prototypes."""
+        protos = self.prototypes()
+        sq_dist = th.cdist(protos, protos).pow(2)
+        d = self.n_roles
+        return -sq_dist.sum() / (d * (d - 1))
+
+    @staticmethod
+    def consistency_loss(role: RoleOutput) -> th.Tensor:
+        """Eq 7: ``KL(P_{t-1} || P_t)`` averaged over agents and samples with a previous step."""
+        valid = (role.length >= 2).float()  # (batch,)
+        log_p_now = th.log_softmax(role.logits, dim=-1)
+        log_p_prev = th.log_softmax(role.prev_logits, dim=-1)
+        kl = (log_p_prev.exp() * (log_p_prev - log_p_now)).sum(-1).mean(-1)  # (batch,)
+        return (kl * valid).sum() / valid.sum().clamp_min(1.0)

@@ -1,0 +1,383 @@
+"""RPMATPolicy: the Role-Guided Prioritized Multi-Agent Transformer as an SB3 policy.
+
+Paper: "RPMAT: Role-Guided Prioritized Multi-Agent Transformer for Dynamic Action Ordering"
+(``shared/paper/rpmat-paper.txt``). One forward pass at rollout time:
+
+1. :class:`~sb3_rpmat.nn.encoder.MATEncoder`: observations -> ``o_hat`` and per-agent values (Eq 3);
+2. roles ``g``: the :class:`~sb3_rpmat.nn.role_encoder.RoleEncoder` over each agent's history
+   (Eq 5), or one of the ablations' stand-ins;
+3. priority scores ``S``: :class:`~sb3_rpmat.nn.rgca.RGCA` (Eq 8-10), or PMAT's observation MLP;
+4. an order ``sigma`` from Plackett-Luce over ``score_scale * S`` (Eq 11);
+5. actions from :class:`~sb3_rpmat.nn.decoder.OrderedDecoder` in that order (Eq 12).
+
+MAT, MAT-Random, PMAT, RPMAT-Fix and RPMAT-Random are settings of ``order`` and ``roles``
+(see :mod:`sb3_rpmat.presets`). The policy works with plain SB3 for acting (``PPO.load(path)``
+then ``predict``); training needs :class:`sb3_rpmat.RPMAT`, which stores the sampled order.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+
+from sb3_rpmat.common.agent_distributions import sample_gumbel
+from sb3_rpmat.common.value_norm import ValueNormalizer
+from sb3_rpmat.distributions import PlackettLuce
+from sb3_rpmat.nn.decoder import OrderedDecoder
+from sb3_rpmat.nn.encoder import MATEncoder
+from sb3_rpmat.nn.rgca import RGCA, ObservationScorer
+from sb3_rpmat.nn.role_encoder import RoleEncoder, RoleOutput
+
+ORDER_MODES = ("learned", "fixed", "random")
+ROLE_MODES = ("learned", "agent_id", "random", "none")
+OBS_KEYS = ("obs", "state", "alive", "action_mask")
+
+
+class ActOutput(NamedTuple):
+    """What one rollout step produces (all agent-indexed)."""
+
+    actions: th.Tensor  # (batch, n) long or (batch, n, A)
+    agent_log_probs: th.Tensor  # (batch, n)
+    agent_values: th.Tensor  # (batch, n), denormalised
+    order: th.Tensor  # (batch, n): order[:, k] = agent acting at position k
+    order_log_prob: th.Tensor  # (batch,)
+    role_noise: th.Tensor | None  # (batch, n, n_roles): Gumbel noise or random roles, to replay
+    scores: th.Tensor | None  # (batch, n) priority scores in (0, 1)
+
+
+class EvalOutput(NamedTuple):
+    """Training-time re-evaluation of stored rollout steps (with gradients)."""
+
+    agent_values: th.Tensor  # (batch, n), normalised (what the value head predicts)
+    agent_log_probs: th.Tensor  # (batch, n)
+    agent_entropy: th.Tensor  # (batch, n)
+    order_log_prob: th.Tensor  # (batch,)
+    order_entropy: th.Tensor  # (batch,)
+    roles: RoleOutput | None
+    scores: th.Tensor | None
+
+
+def check_joint_spaces(observation_space: spaces.Space, action_space: spaces.Space) -> tuple[int, int, bool]:
+    """Validate the joint env's spaces; return ``(n_agents, action_dim, discrete)``."""
+    if not isinstance(observation_space, spaces.Dict) or any(k not in observation_space.spaces for k in OBS_KEYS):
+        raise ValueError(
+            f"RPMAT needs the joint env's Dict observation with keys {OBS_KEYS} (build the env with "
+            f"envs.make_env or envs.joint.JointEnv); got {observation_space}"
+        )
+    n_agents = observation_space["obs"].shape[0]
+    if isinstance(action_space, spaces.MultiDiscrete):
+        nvec = np.asarray(action_space.nvec)
+        if nvec.ndim != 1 or len(nvec) != n_agents or len(set(nvec.tolist())) != 1:
+            raise ValueError(f"expected MultiDiscrete([A] * {n_agents}) (padded, flat); got nvec={nvec}")
+        return n_agents, int(nvec[0]), True
+    if isinstance(action_space, spaces.Box) and len(action_space.shape) == 2 and action_space.shape[0] == n_agents:
+        return n_agents, int(action_space.shape[1]), False
+    raise ValueError(f"expected Box({n_agents}, act_dim) or MultiDiscrete actions; got {action_space}")
+
+
+class RPMATPolicy(ActorCriticPolicy):
+    """RPMAT actor-critic over the joint multi-agent env.
+
+    :param observation_space: the joint env's Dict space (``obs``, ``state``, ``alive``, ``action_mask``)
+    :param action_space: ``Box(n_agents, act_dim)`` or ``MultiDiscrete([A] * n_agents)``
+    :param lr_schedule: learning-rate schedule
+    :param n_embd: transformer width
+    :param n_head: attention heads
+    :param n_block: blocks in the encoder and in the decoder
+    :param order: ``"learned"`` (Plackett-Luce over scores), ``"fixed"`` (agent index order) or
+        ``"random"`` (a uniformly random order each step)
+    :param roles: role vectors fed to RGCA: ``"learned"`` (role encoder), ``"agent_id"`` (static
+        one-hot ids, RPMAT-Fix), ``"random"`` (a random one-hot role each step, RPMAT-Random), or
+        ``"none"`` (scores from ``o_hat`` only, PMAT)
+    :param n_roles: number of role prototypes ``d``
+    :param role_hidden: GRU / prototype size
+    :param history_len: observations the role encoder sees (current one included)
+    :param gumbel_tau: Gumbel-Softmax temperature (Eq 5)
+    :param score_scale: Plackett-Luce logits are ``score_scale * S``; 1 is the paper's Eq 10-11
+    :param decode: ``"cache"`` (incremental decoding) or ``"recompute"`` (MAT-style full prefix)
+    :param log_std_init: initial log-std of Gaussian actions
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Dict,
+        action_space: spaces.Space,
+        lr_schedule: Schedule,
+        n_embd: int = 64,
+        n_head: int = 1,
+        n_block: int = 1,
+        order: str = "learned",
+        roles: str = "learned",
+        n_roles: int = 4,
+        role_hidden: int = 64,
+        history_len: int = 8,
+        gumbel_tau: float = 1.0,
+        score_scale: float = 1.0,
+        decode: str = "cache",
+        log_std_init: float = -1.0,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        **_sb3_kwargs: Any,  # use_sde etc., passed by SB3's loaders; meaningless here
+    ) -> None:
+        self.n_agents, self.act_dim, self.discrete = check_joint_spaces(observation_space, action_space)
+        if order not in ORDER_MODES:
+            raise ValueError(f"order must be one of {ORDER_MODES}, got {order!r}")
+        if roles not in ROLE_MODES:
+            raise ValueError(f"roles must be one of {ROLE_MODES}, got {roles!r}")
+        if order != "learned" and roles != "none":
+            raise ValueError(f"roles={roles!r} only shape a learned order; use roles='none' with order={order!r}")
+        if history_len < 1:
+            raise ValueError(f"history_len must be >= 1, got {history_len}")
+        if decode not in ("cache", "recompute"):
+            raise ValueError(f"decode must be 'cache' or 'recompute', got {decode!r}")
+        self.obs_dim = int(observation_space["obs"].shape[1])
+        self.n_embd, self.n_head, self.n_block = n_embd, n_head, n_block
+        self.order_mode, self.role_mode = order, roles
+        self.n_roles, self.role_hidden, self.history_len = n_roles, role_hidden, history_len
+        self.gumbel_tau, self.score_scale, self.decode = gumbel_tau, score_scale, decode
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            ortho_init=False,
+            log_std_init=log_std_init,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+        )
+
+    # construction ------------------------------------------------------------------------------
+    @property
+    def learns_order(self) -> bool:
+        return self.order_mode == "learned"
+
+    @property
+    def uses_history(self) -> bool:
+        return self.role_mode == "learned"
+
+    @property
+    def role_noise_dim(self) -> int:
+        """Size of the per-agent noise the buffer must store to replay the role sample."""
+        return self.n_roles if self.role_mode in ("learned", "random") else 0
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        self.encoder = MATEncoder(self.obs_dim, self.n_embd, self.n_head, self.n_block)
+        self.value_norm = ValueNormalizer()
+        self.role_encoder = None
+        self.scorer: RGCA | ObservationScorer | None = None
+        if self.role_mode == "learned":
+            self.role_encoder = RoleEncoder(self.obs_dim, self.n_roles, self.role_hidden, self.gumbel_tau)
+        if self.learns_order:
+            role_dim = self.n_agents if self.role_mode == "agent_id" else self.n_roles
+            self.scorer = ObservationScorer(self.n_embd) if self.role_mode == "none" else RGCA(role_dim, self.n_embd)
+        self.decoder = OrderedDecoder(
+            self.act_dim, self.discrete, self.n_embd, self.n_head, self.n_block, self.log_std_init
+        )
+        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        for key in ("net_arch", "activation_fn", "ortho_init", "use_sde", "full_std", "use_expln",
+                    "squash_output", "features_extractor_class", "features_extractor_kwargs",
+                    "share_features_extractor", "normalize_images"):
+            data.pop(key, None)
+        data.update(
+            n_embd=self.n_embd, n_head=self.n_head, n_block=self.n_block, order=self.order_mode,
+            roles=self.role_mode, n_roles=self.n_roles, role_hidden=self.role_hidden,
+            history_len=self.history_len, gumbel_tau=self.gumbel_tau, score_scale=self.score_scale,
+            decode=self.decode,
+        )
+        return data
+
+    # history -----------------------------------------------------------------------------------
+    def advance_history(
+        self, history: th.Tensor | None, length: th.Tensor | None, obs: th.Tensor, episode_start: th.Tensor | None
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """Append the newest observation to a right-aligned window.
+
+        :param history: ``(batch, H, n, obs_dim)`` or ``None`` (nothing seen yet)
+        :param length: ``(batch,)`` episode steps in the window
+        :param obs: ``(batch, n, obs_dim)`` the observation just received
+        :param episode_start: ``(batch,)`` bool, True where ``obs`` starts an episode
+        """
+        batch = obs.shape[0]
+        if history is None or length is None:
+            history = obs.new_zeros(batch, self.history_len, self.n_agents, self.obs_dim)
+            length = th.zeros(batch, dtype=th.long, device=obs.device)
+        history = th.cat([history[:, 1:], obs.unsqueeze(1)], dim=1)
+        length = (length + 1).clamp_max(self.history_len)
+        if episode_start is not None:
+            length = th.where(episode_start.bool(), th.ones_like(length), length)
+        return history, length
+
+    # the model ---------------------------------------------------------------------------------
+    def _role_vectors(
+        self,
+        obs: PyTorchObs,
+        history: th.Tensor | None,
+        length: th.Tensor | None,
+        role_noise: th.Tensor | None,
+        sample: bool,
+    ) -> tuple[th.Tensor | None, RoleOutput | None, th.Tensor | None]:
+        """Role vectors ``g`` for RGCA, the role encoder's output and the noise to store."""
+        agent_obs = obs["obs"]
+        if self.role_mode == "none":
+            return None, None, None
+        if self.role_mode == "agent_id":
+            return agent_obs[..., -self.n_agents :], None, None  # the joint env's one-hot ids
+        if self.role_mode == "random":
+            if role_noise is None and sample:
+                idx = th.randint(self.n_roles, agent_obs.shape[:2], device=agent_obs.device)
+                role_noise = th.nn.functional.one_hot(idx, self.n_roles).float()
+            if role_noise is None:  # deterministic: no role information at all
+                g = agent_obs.new_full((*agent_obs.shape[:2], self.n_roles), 1.0 / self.n_roles)
+                return g, None, None
+            return role_noise, None, role_noise
+        assert self.role_encoder is not None
+        if history is None or length is None:  # only the current observation is known
+            history = agent_obs.unsqueeze(1)
+            length = th.ones(agent_obs.shape[0], dtype=th.long, device=agent_obs.device)
+        role = self.role_encoder(history, length)
+        if role_noise is None and sample:
+            role_noise = sample_gumbel(role.logits)
+        return self.role_encoder.assign(role.logits, role_noise), role, role_noise
+
+    def _order_distribution(self, scores: th.Tensor | None, batch: int, like: th.Tensor) -> PlackettLuce | None:
+        if self.order_mode == "fixed":
+            return None
+        if self.order_mode == "random":
+            return PlackettLuce(like.new_zeros(batch, self.n_agents))  # uniform over orders
+        assert scores is not None
+        return PlackettLuce(self.score_scale * scores)  # Eq 11 with a temperature
+
+    def _fixed_order(self, batch: int, device: th.device) -> th.Tensor:
+        return th.arange(self.n_agents, device=device).expand(batch, -1)
+
+    def _encode(self, obs: PyTorchObs, history, length, role_noise, sample: bool):
+        o_hat, values = self.encoder(obs["obs"])  # (batch, n, n_embd), (batch, n)
+        g, role, role_noise = self._role_vectors(obs, history, length, role_noise, sample)
+        scores = self.scorer(g, o_hat) if self.scorer is not None else None
+        return o_hat, values, role, role_noise, scores
+
+    @th.no_grad()
+    def act(
+        self,
+        obs: PyTorchObs,
+        history: th.Tensor | None = None,
+        length: th.Tensor | None = None,
+        deterministic: bool = False,
+    ) -> ActOutput:
+        """Rollout step: sample (or pick greedily) roles, an order and the actions.
+
+        :param obs: joint observation tensors
+        :param history: ``(batch, H, n, obs_dim)`` right-aligned observation window (role encoder)
+        :param length: ``(batch,)`` episode steps inside the window
+        :param deterministic: greedy order, noise-free roles, mean / argmax actions
+        """
+        o_hat, values, _, role_noise, scores = self._encode(obs, history, length, None, not deterministic)
+        batch = o_hat.shape[0]
+        dist = self._order_distribution(scores, batch, o_hat)
+        if dist is None:
+            order = self._fixed_order(batch, o_hat.device)
+            order_log_prob = o_hat.new_zeros(batch)
+        else:
+            order = dist.get_order(deterministic)
+            order_log_prob = dist.log_prob(order)
+        decoded = self.decoder.generate(o_hat, order, obs["action_mask"], deterministic, self.decode)
+        return ActOutput(
+            decoded.actions, decoded.log_prob, self.value_norm.denormalize(values), order,
+            order_log_prob, role_noise, scores,
+        )
+
+    def evaluate(
+        self,
+        obs: PyTorchObs,
+        actions: th.Tensor,
+        order: th.Tensor,
+        history: th.Tensor | None,
+        length: th.Tensor | None,
+        role_noise: th.Tensor | None,
+    ) -> EvalOutput:
+        """Re-score stored steps in their stored order, replaying the stored role noise.
+
+        :param actions: ``(batch, n)`` or ``(batch, n, A)`` agent-indexed
+        :param order: ``(batch, n)`` the sampled order
+        """
+        o_hat, values, role, _, scores = self._encode(obs, history, length, role_noise, sample=False)
+        log_prob, entropy = self.decoder.evaluate(o_hat, order, actions, obs["action_mask"])
+        dist = self._order_distribution(scores, o_hat.shape[0], o_hat)
+        if dist is None:
+            order_log_prob = order_entropy = o_hat.new_zeros(o_hat.shape[0])
+        else:
+            order_log_prob = dist.log_prob(order)
+            order_entropy = dist.entropy(order)
+        return EvalOutput(values, log_prob, entropy, order_log_prob, order_entropy, role, scores)
+
+    @th.no_grad()
+    def agent_values(self, obs: PyTorchObs) -> th.Tensor:
+        """Denormalised per-agent values ``(batch, n)``; they depend on the current observation only."""
+        return self.value_norm.denormalize(self.encoder(obs["obs"])[1])
+
+    # SB3 interface -----------------------------------------------------------------------------
+    def _team(self, per_agent: th.Tensor, obs: PyTorchObs) -> th.Tensor:
+        alive = obs["alive"]
+        return (per_agent * alive).sum(-1) / alive.sum(-1).clamp_min(1.0)
+
+    def forward(self, obs: PyTorchObs, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """SB3's rollout call, without history: actions, team value ``(batch, 1)``, joint log-prob."""
+        out = self.act(obs, deterministic=deterministic)
+        log_prob = (out.agent_log_probs * obs["alive"]).sum(-1) + out.order_log_prob
+        return self._flat(out.actions), self._team(out.agent_values, obs).unsqueeze(-1), log_prob
+
+    def _flat(self, actions: th.Tensor) -> th.Tensor:
+        return actions if self.discrete else actions.reshape(actions.shape[0], -1)
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        return self._flat(self.act(observation, deterministic=deterministic).actions)
+
+    def predict_values(self, obs: PyTorchObs) -> th.Tensor:
+        return self._team(self.agent_values(obs), obs).unsqueeze(-1)
+
+    def evaluate_actions(self, obs: PyTorchObs, actions: th.Tensor):  # type: ignore[override]
+        raise NotImplementedError(
+            "RPMATPolicy is trained by sb3_rpmat.RPMAT, which stores the sampled agent order: "
+            "load the checkpoint with RPMAT.load(path) to continue training (PPO.load is for acting)."
+        )
+
+    def predict(  # type: ignore[override]
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """Act from numpy observations, keeping the role encoder's history in ``state``.
+
+        Like SB3's recurrent policies: pass the returned ``state`` and ``episode_start`` back on
+        the next call (``evaluate_policy`` and ``EvalCallback`` do). ``state`` is
+        ``(history, length)`` when the policy uses a history, else ``None``.
+        """
+        self.set_training_mode(False)
+        obs, vectorized = self.obs_to_tensor(observation)
+        history = length = None
+        if self.uses_history:
+            prev_hist, prev_len = (None, None) if state is None else (
+                th.as_tensor(state[0], device=self.device), th.as_tensor(state[1], device=self.device)
+            )
+            starts = None if episode_start is None else th.as_tensor(np.asarray(episode_start), device=self.device)
+            history, length = self.advance_history(prev_hist, prev_len, obs["obs"], starts)
+        actions = self.act(obs, history, length, deterministic=deterministic).actions.cpu().numpy()
+        actions = actions.reshape((-1, *self.action_space.shape))
+        if isinstance(self.action_space, spaces.Box):
+            actions = np.clip(actions, self.action_space.low, self.action_space.high)
+        if not vectorized:
+            actions = actions.squeeze(axis=0)
+        new_state = None if history is None else (history.cpu().numpy(), length.cpu().numpy())
+        return actions, new_state
+
+
+MultiAgentTransformerPolicy = RPMATPolicy

@@ -1,0 +1,315 @@
+"""RPMAT: PPO with an order-ranking loss and role regularisers (paper Section III-D).
+
+The total loss (Eq 15) per minibatch is::
+
+    L = L_dec + vf_coef * L_enc - ent_coef * H(actions) - order_ent_coef * H(order)
+        + rank_coef * L_rank + distinct_coef * L_distinct + consist_coef * L_consist
+
+* ``L_dec`` (Eq 4): PPO clip with one ratio *per agent*, each agent's action re-scored in the
+  stored order with its predecessors' stored actions, and that agent's GAE advantage;
+* ``L_enc`` (Eq 3): per-agent value loss (optionally clipped, Huber, on normalised targets);
+* ``L_rank`` (Eq 13): PPO clip on the ratio of Plackett-Luce probabilities of the stored order,
+  with the global advantage (mean over alive agents of their normalised advantages);
+* ``L_distinct`` / ``L_consist`` (Eq 6, 7, 14): the role encoder's regularisers.
+
+Presets (MAT, PMAT, ablations) switch terms off through the policy: a fixed or uniformly random
+order has no rank loss, a policy without a role encoder has no role losses.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+import torch as th
+import torch.nn.functional as F
+from gymnasium import spaces
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from stable_baselines3.common.utils import explained_variance, obs_as_tensor
+from stable_baselines3.common.vec_env import VecEnv
+
+from sb3_rpmat.buffers import RPMATRolloutBuffer
+from sb3_rpmat.policies import RPMATPolicy
+
+
+class RPMAT(PPO):
+    """Role-Guided Prioritized Multi-Agent Transformer, trained with PPO.
+
+    Paper: "RPMAT: Role-Guided Prioritized Multi-Agent Transformer for Dynamic Action Ordering".
+    Takes every :class:`~stable_baselines3.PPO` argument, plus:
+
+    :param rank_coef: ``lambda_Rank`` (Eq 15), weight of the order-ranking loss (Eq 13)
+    :param distinct_coef: ``lambda_dist`` (Eq 14), weight of the distinct-role loss (Eq 6)
+    :param consist_coef: ``lambda_consist`` (Eq 14), weight of the temporal-consistency loss (Eq 7)
+    :param order_ent_coef: weight of the order entropy bonus
+    :param clip_range_rank: clip range of the rank ratio (``None``: same as ``clip_range``)
+    :param normalize_values: train the value head on running-normalised targets (MAT's ValueNorm)
+    :param huber_delta: Huber loss threshold for the value loss (``None``: squared error)
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        "RPMATPolicy": RPMATPolicy,
+        "MultiInputPolicy": RPMATPolicy,
+    }
+    policy: RPMATPolicy
+    rollout_buffer: RPMATRolloutBuffer
+
+    def __init__(
+        self,
+        policy: str | type[RPMATPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 5e-4,
+        n_steps: int = 256,
+        batch_size: int = 256,
+        n_epochs: int = 10,
+        gamma: float = 0.99,
+        gae_lambda: float = 0.95,
+        clip_range: float | Schedule = 0.2,
+        clip_range_vf: float | Schedule | None = None,
+        normalize_advantage: bool = True,
+        ent_coef: float = 0.01,
+        vf_coef: float = 1.0,
+        max_grad_norm: float = 0.5,
+        rank_coef: float = 1.0,
+        distinct_coef: float = 0.01,
+        consist_coef: float = 0.01,
+        order_ent_coef: float = 0.0,
+        clip_range_rank: float | None = None,
+        normalize_values: bool = True,
+        huber_delta: float | None = 10.0,
+        **kwargs: Any,
+    ) -> None:
+        for name, value in (("rank_coef", rank_coef), ("distinct_coef", distinct_coef),
+                            ("consist_coef", consist_coef), ("order_ent_coef", order_ent_coef)):
+            if value < 0:
+                raise ValueError(f"{name} must be >= 0, got {value}")
+        self.rank_coef = rank_coef
+        self.distinct_coef = distinct_coef
+        self.consist_coef = consist_coef
+        self.order_ent_coef = order_ent_coef
+        self.clip_range_rank = clip_range_rank
+        self.normalize_values = normalize_values
+        self.huber_delta = huber_delta
+        self._history: th.Tensor | None = None
+        self._history_length: th.Tensor | None = None
+        #: max |ratio - 1| (and |value change|) on the first minibatch of the last train() call
+        self.first_minibatch_deviation: dict[str, float] = {}
+        super().__init__(
+            policy, env, learning_rate=learning_rate, n_steps=n_steps, batch_size=batch_size,
+            n_epochs=n_epochs, gamma=gamma, gae_lambda=gae_lambda, clip_range=clip_range,
+            clip_range_vf=clip_range_vf, normalize_advantage=normalize_advantage, ent_coef=ent_coef,
+            vf_coef=vf_coef, max_grad_norm=max_grad_norm, **kwargs,
+        )
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        if not isinstance(self.policy, RPMATPolicy):
+            raise TypeError(f"RPMAT trains an RPMATPolicy, got {type(self.policy).__name__}")
+        self.rollout_buffer = RPMATRolloutBuffer(
+            self.n_steps,
+            self.observation_space,  # type: ignore[arg-type]
+            self.action_space,
+            device=self.device,
+            gamma=self.gamma,
+            gae_lambda=self.gae_lambda,
+            n_envs=self.n_envs,
+            history_len=self.policy.history_len if self.policy.uses_history else 0,
+            role_dim=self.policy.role_noise_dim,
+        )
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "_history", "_history_length"]
+
+    def _setup_learn(self, total_timesteps: int, callback: Any = None, reset_num_timesteps: bool = True,
+                     tb_log_name: str = "run", progress_bar: bool = False) -> tuple[int, BaseCallback]:
+        restart = reset_num_timesteps or self._last_obs is None
+        result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        if restart or self._history is None:
+            self._history = self._history_length = None
+            if self.policy.uses_history:
+                obs = obs_as_tensor(self._last_obs, self.device)["obs"]  # type: ignore[arg-type]
+                starts = th.ones(obs.shape[0], dtype=th.bool, device=self.device)
+                self._history, self._history_length = self.policy.advance_history(None, None, obs, starts)
+        return result
+
+    # rollout -----------------------------------------------------------------------------------
+    def _env_actions(self, actions: np.ndarray) -> np.ndarray:
+        actions = actions.reshape((-1, *self.action_space.shape))
+        if isinstance(self.action_space, spaces.Box):
+            actions = np.clip(actions, self.action_space.low, self.action_space.high)
+        return actions
+
+    def collect_rollouts(  # type: ignore[override]
+        self,
+        env: VecEnv,
+        callback: BaseCallback,
+        rollout_buffer: RPMATRolloutBuffer,
+        n_rollout_steps: int,
+    ) -> bool:
+        """Collect ``n_rollout_steps`` per env, storing the sampled order and role noise.
+
+        Follows the structure of SB3's ``OnPolicyAlgorithm.collect_rollouts`` (callbacks, info
+        buffer, time-limit bootstrapping), with per-agent values and the role-history window.
+        """
+        assert self._last_obs is not None, "No previous observation was provided"
+        self.policy.set_training_mode(False)
+        rollout_buffer.reset()
+        if self._history is not None:
+            rollout_buffer.set_history_prefix(self._history[:, :-1].cpu().numpy())
+        callback.on_rollout_start()
+        n_agents = self.policy.n_agents
+        for _ in range(n_rollout_steps):
+            obs_tensor = obs_as_tensor(self._last_obs, self.device)  # type: ignore[arg-type]
+            out = self.policy.act(obs_tensor, self._history, self._history_length)
+            actions = out.actions.cpu().numpy()
+            new_obs, rewards, dones, infos = env.step(self._env_actions(actions))
+            self.num_timesteps += env.num_envs
+            callback.update_locals(locals())
+            if not callback.on_step():
+                return False
+            self._update_info_buffer(infos, dones)
+
+            agent_rewards = np.repeat(rewards.astype(np.float32)[:, None], n_agents, axis=1)
+            for idx, done in enumerate(dones):
+                terminal_obs = infos[idx].get("terminal_observation")
+                if done and terminal_obs is not None and infos[idx].get("TimeLimit.truncated", False):
+                    # time limit: bootstrap each agent with its own value of the last observation
+                    term = obs_as_tensor({k: v[None] for k, v in terminal_obs.items()}, self.device)
+                    agent_rewards[idx] += self.gamma * self.policy.agent_values(term)[0].cpu().numpy()
+
+            rollout_buffer.add(
+                self._last_obs,  # type: ignore[arg-type]
+                actions, agent_rewards, self._last_episode_starts, out.agent_values, out.agent_log_probs,
+                out.order, out.order_log_prob, out.role_noise, self._history_length,
+            )
+            self._last_obs = new_obs  # type: ignore[assignment]
+            self._last_episode_starts = dones
+            if self._history is not None:
+                new_agent_obs = obs_as_tensor(new_obs, self.device)["obs"]  # type: ignore[arg-type]
+                starts = th.as_tensor(dones, device=self.device)
+                self._history, self._history_length = self.policy.advance_history(
+                    self._history, self._history_length, new_agent_obs, starts
+                )
+
+        last_values = self.policy.agent_values(obs_as_tensor(new_obs, self.device))  # type: ignore[arg-type]
+        rollout_buffer.compute_returns_and_advantage(last_values=last_values, dones=dones)
+        callback.update_locals(locals())
+        callback.on_rollout_end()
+        return True
+
+    # update ------------------------------------------------------------------------------------
+    def _value_loss(self, values: th.Tensor, old: th.Tensor, target: th.Tensor, clip_vf: float | None) -> th.Tensor:
+        """Element-wise Eq 3 term on normalised values, with optional clipping around the old ones."""
+        if clip_vf is not None:
+            values = old + (values - old).clamp(-clip_vf, clip_vf)
+        if self.huber_delta is not None:
+            return F.huber_loss(values, target, reduction="none", delta=self.huber_delta)
+        return (values - target).pow(2)
+
+    def train(self) -> None:
+        """Several epochs of minibatch updates on the rollout (Eq 15)."""
+        policy = self.policy
+        policy.set_training_mode(True)
+        self._update_learning_rate(policy.optimizer)
+        clip = float(self.clip_range(self._current_progress_remaining))
+        clip_vf = None if self.clip_range_vf is None else float(self.clip_range_vf(self._current_progress_remaining))
+        clip_rank = clip if self.clip_range_rank is None else float(self.clip_range_rank)
+        buffer = self.rollout_buffer
+        if self.normalize_advantage:
+            buffer.normalize_advantages()
+        norm = policy.value_norm
+        logs: dict[str, list[float]] = {}
+        self.first_minibatch_deviation = {}
+        continue_training = True
+
+        def log(name: str, value: th.Tensor | float) -> None:
+            logs.setdefault(name, []).append(float(value.detach()) if isinstance(value, th.Tensor) else value)
+
+        for epoch in range(self.n_epochs):
+            for batch in buffer.get(self.batch_size):
+                ev = policy.evaluate(batch.observations, batch.actions, batch.orders, batch.history,
+                                     batch.history_length, batch.role_noise)
+                alive = batch.observations["alive"]  # (B, n)
+                n_alive = alive.sum().clamp_min(1.0)
+                adv = batch.agent_advantages  # (B, n)
+
+                # Eq 4: one clipped ratio per agent
+                log_ratio = ev.agent_log_probs - batch.old_agent_log_probs
+                ratio = log_ratio.exp()
+                surrogate = th.min(ratio * adv, ratio.clamp(1 - clip, 1 + clip) * adv)
+                policy_loss = -(surrogate * alive).sum() / n_alive
+
+                # Eq 3: per-agent value loss
+                old_values = norm.normalize(batch.old_agent_values)
+                value_loss = (self._value_loss(ev.agent_values, old_values, norm.normalize(batch.agent_returns),
+                                               clip_vf) * alive).sum() / n_alive
+                entropy = (ev.agent_entropy * alive).sum() / n_alive
+                loss = policy_loss + self.vf_coef * value_loss - self.ent_coef * entropy
+
+                order_log_ratio = ev.order_log_prob - batch.old_order_log_probs
+                if policy.learns_order:
+                    # Eq 13: PPO clip on the order's Plackett-Luce probability, global advantage
+                    team_adv = (adv * alive).sum(-1) / alive.sum(-1).clamp_min(1.0)
+                    order_ratio = order_log_ratio.exp()
+                    rank_loss = -th.min(order_ratio * team_adv,
+                                        order_ratio.clamp(1 - clip_rank, 1 + clip_rank) * team_adv).mean()
+                    order_entropy = ev.order_entropy.mean()
+                    loss = loss + self.rank_coef * rank_loss - self.order_ent_coef * order_entropy
+                    log("rank_loss", rank_loss)
+                    log("order_entropy", order_entropy)
+                    log("order_clip_fraction", ((order_ratio - 1).abs() > clip_rank).float().mean())
+                if policy.role_encoder is not None and ev.roles is not None:
+                    # Eq 14: role regularisers
+                    distinct = policy.role_encoder.distinct_loss()
+                    consist = policy.role_encoder.consistency_loss(ev.roles)
+                    loss = loss + self.distinct_coef * distinct + self.consist_coef * consist
+                    log("distinct_loss", distinct)
+                    log("consist_loss", consist)
+
+                if not self.first_minibatch_deviation:
+                    with th.no_grad():
+                        self.first_minibatch_deviation = {
+                            "action_ratio": float(((log_ratio.exp() - 1).abs() * alive).max()),
+                            "order_ratio": float((order_log_ratio.exp() - 1).abs().max()),
+                            "value": float((ev.agent_values - old_values).abs().max()),
+                        }
+                with th.no_grad():
+                    approx_kl = float((((ratio - 1) - log_ratio) * alive).sum() / n_alive)
+                log("policy_loss", policy_loss)
+                log("value_loss", value_loss)
+                log("entropy_loss", -entropy)
+                log("approx_kl", approx_kl)
+                log("clip_fraction", (((ratio - 1).abs() > clip).float() * alive).sum() / n_alive)
+                log("loss", loss)
+                if self.target_kl is not None and approx_kl > 1.5 * self.target_kl:
+                    continue_training = False
+                    if self.verbose >= 1:
+                        print(f"Early stopping at epoch {epoch} due to reaching max kl: {approx_kl:.2f}")
+                    break
+
+                policy.optimizer.zero_grad()
+                loss.backward()
+                th.nn.utils.clip_grad_norm_(policy.parameters(), self.max_grad_norm)
+                policy.optimizer.step()
+            self._n_updates += 1
+            if not continue_training:
+                break
+
+        if self.normalize_values:
+            norm.update(th.as_tensor(buffer.agent_returns[buffer.observations["alive"] > 0.5], device=self.device))
+        for name, values in logs.items():
+            self.logger.record(f"train/{name}", float(np.mean(values)))
+        alive_flat = buffer.observations["alive"] > 0.5
+        self.logger.record(
+            "train/explained_variance",
+            explained_variance(buffer.agent_values[alive_flat].ravel(), buffer.agent_returns[alive_flat].ravel()),
+        )
+        if hasattr(policy.decoder.action_head, "log_std"):
+            self.logger.record("train/std", float(policy.decoder.action_head.log_std.exp().mean()))
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/clip_range", clip)
+        if clip_vf is not None:
+            self.logger.record("train/clip_range_vf", clip_vf)
