@@ -1,10 +1,14 @@
 """sb3-rpmat: the Role-Guided Prioritized Multi-Agent Transformer for Stable-Baselines3."""
 
 from sb3_rpmat.distributions import PlackettLuce
+from sb3_rpmat.mappo import IPPOPolicy, MAPPOPolicy
 from sb3_rpmat.policies import RPMATPolicy
 from sb3_rpmat.presets import ALGOS, AlgoSpec, get_spec, make_model
 from sb3_rpmat.rpmat import RPMAT
 
 __version__ = "0.1.0"
 
-__all__ = ["ALGOS", "RPMAT", "AlgoSpec", "PlackettLuce", "RPMATPolicy", "__version__", "get_spec", "make_model"]
+__all__ = [
+    "ALGOS", "RPMAT", "AlgoSpec", "IPPOPolicy", "MAPPOPolicy", "PlackettLuce", "RPMATPolicy",
+    "__version__", "get_spec", "make_model",
+]

@@ -48,6 +48,7 @@ class ActOutput(NamedTuple):
     order_log_prob: th.Tensor  # (batch,)
     role_noise: th.Tensor | None  # (batch, n, n_roles): Gumbel noise or random roles, to replay
     scores: th.Tensor | None  # (batch, n) priority scores in (0, 1)
+    roles: th.Tensor | None  # (batch, n, role_dim) role vectors g fed to RGCA
 
 
 class EvalOutput(NamedTuple):
@@ -261,7 +262,7 @@ class RPMATPolicy(ActorCriticPolicy):
         o_hat, values = self.encoder(obs["obs"])  # (batch, n, n_embd), (batch, n)
         g, role, role_noise = self._role_vectors(obs, history, length, role_noise, sample)
         scores = self.scorer(g, o_hat) if self.scorer is not None else None
-        return o_hat, values, role, role_noise, scores
+        return o_hat, values, g, role, role_noise, scores
 
     @th.no_grad()
     def act(
@@ -278,7 +279,7 @@ class RPMATPolicy(ActorCriticPolicy):
         :param length: ``(batch,)`` episode steps inside the window
         :param deterministic: greedy order, noise-free roles, mean / argmax actions
         """
-        o_hat, values, _, role_noise, scores = self._encode(obs, history, length, None, not deterministic)
+        o_hat, values, g, _, role_noise, scores = self._encode(obs, history, length, None, not deterministic)
         batch = o_hat.shape[0]
         dist = self._order_distribution(scores, batch, o_hat)
         if dist is None:
@@ -290,7 +291,7 @@ class RPMATPolicy(ActorCriticPolicy):
         decoded = self.decoder.generate(o_hat, order, obs["action_mask"], deterministic, self.decode)
         return ActOutput(
             decoded.actions, decoded.log_prob, self.value_norm.denormalize(values), order,
-            order_log_prob, role_noise, scores,
+            order_log_prob, role_noise, scores, g,
         )
 
     def evaluate(
@@ -307,7 +308,7 @@ class RPMATPolicy(ActorCriticPolicy):
         :param actions: ``(batch, n)`` or ``(batch, n, A)`` agent-indexed
         :param order: ``(batch, n)`` the sampled order
         """
-        o_hat, values, role, _, scores = self._encode(obs, history, length, role_noise, sample=False)
+        o_hat, values, _, role, _, scores = self._encode(obs, history, length, role_noise, sample=False)
         log_prob, entropy = self.decoder.evaluate(o_hat, order, actions, obs["action_mask"])
         dist = self._order_distribution(scores, o_hat.shape[0], o_hat)
         if dist is None:

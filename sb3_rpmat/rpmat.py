@@ -31,7 +31,7 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import explained_variance, obs_as_tensor
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_rpmat.buffers import RPMATRolloutBuffer
+from sb3_rpmat.buffers import RPMATRolloutBuffer, RPMATRolloutSamples
 from sb3_rpmat.policies import RPMATPolicy
 
 
@@ -209,6 +209,60 @@ class RPMAT(PPO):
             return F.huber_loss(values, target, reduction="none", delta=self.huber_delta)
         return (values - target).pow(2)
 
+    def compute_losses(
+        self, batch: RPMATRolloutSamples, clip: float, clip_vf: float | None, clip_rank: float
+    ) -> dict[str, th.Tensor]:
+        """Every term of Eq 15 on one minibatch, plus diagnostics; ``"loss"`` is the total.
+
+        Terms a preset does not have (no learned order: no ``rank``; no role encoder: no role
+        losses) are absent from the dict.
+        """
+        policy = self.policy
+        ev = policy.evaluate(batch.observations, batch.actions, batch.orders, batch.history,
+                             batch.history_length, batch.role_noise)
+        alive = batch.observations["alive"]  # (B, n)
+        n_alive = alive.sum().clamp_min(1.0)
+        adv = batch.agent_advantages  # (B, n)
+        out: dict[str, th.Tensor] = {}
+
+        # Eq 4: one clipped ratio per agent, with that agent's advantage
+        log_ratio = ev.agent_log_probs - batch.old_agent_log_probs
+        ratio = log_ratio.exp()
+        surrogate = th.min(ratio * adv, ratio.clamp(1 - clip, 1 + clip) * adv)
+        out["policy_loss"] = -(surrogate * alive).sum() / n_alive
+        # Eq 3: per-agent value loss on normalised targets
+        norm = policy.value_norm
+        old_values = norm.normalize(batch.old_agent_values)
+        value_terms = self._value_loss(ev.agent_values, old_values, norm.normalize(batch.agent_returns), clip_vf)
+        out["value_loss"] = (value_terms * alive).sum() / n_alive
+        out["entropy"] = (ev.agent_entropy * alive).sum() / n_alive
+        loss = out["policy_loss"] + self.vf_coef * out["value_loss"] - self.ent_coef * out["entropy"]
+
+        order_log_ratio = ev.order_log_prob - batch.old_order_log_probs
+        if policy.learns_order:
+            # Eq 13: PPO clip on the stored order's Plackett-Luce probability, global advantage
+            team_adv = (adv * alive).sum(-1) / alive.sum(-1).clamp_min(1.0)
+            order_ratio = order_log_ratio.exp()
+            clipped = order_ratio.clamp(1 - clip_rank, 1 + clip_rank)
+            out["rank_loss"] = -th.min(order_ratio * team_adv, clipped * team_adv).mean()
+            out["order_entropy"] = ev.order_entropy.mean()
+            loss = loss + self.rank_coef * out["rank_loss"] - self.order_ent_coef * out["order_entropy"]
+            with th.no_grad():
+                out["order_clip_fraction"] = ((order_ratio - 1).abs() > clip_rank).float().mean()
+        if policy.role_encoder is not None and ev.roles is not None:
+            # Eq 14: L_Role = lambda_dist * L_distinct + lambda_consist * L_consist
+            out["distinct_loss"] = policy.role_encoder.distinct_loss()
+            out["consist_loss"] = policy.role_encoder.consistency_loss(ev.roles)
+            loss = loss + self.distinct_coef * out["distinct_loss"] + self.consist_coef * out["consist_loss"]
+        out["loss"] = loss  # Eq 15
+        with th.no_grad():
+            out["approx_kl"] = (((ratio - 1) - log_ratio) * alive).sum() / n_alive
+            out["clip_fraction"] = (((ratio - 1).abs() > clip).float() * alive).sum() / n_alive
+            out["max_action_ratio_dev"] = ((ratio - 1).abs() * alive).max()
+            out["max_order_ratio_dev"] = (order_log_ratio.exp() - 1).abs().max()
+            out["max_value_dev"] = (ev.agent_values - old_values).abs().max()
+        return out
+
     def train(self) -> None:
         """Several epochs of minibatch updates on the rollout (Eq 15)."""
         policy = self.policy
@@ -220,95 +274,47 @@ class RPMAT(PPO):
         buffer = self.rollout_buffer
         if self.normalize_advantage:
             buffer.normalize_advantages()
-        norm = policy.value_norm
         logs: dict[str, list[float]] = {}
         self.first_minibatch_deviation = {}
         continue_training = True
-
-        def log(name: str, value: th.Tensor | float) -> None:
-            logs.setdefault(name, []).append(float(value.detach()) if isinstance(value, th.Tensor) else value)
-
         for epoch in range(self.n_epochs):
             for batch in buffer.get(self.batch_size):
-                ev = policy.evaluate(batch.observations, batch.actions, batch.orders, batch.history,
-                                     batch.history_length, batch.role_noise)
-                alive = batch.observations["alive"]  # (B, n)
-                n_alive = alive.sum().clamp_min(1.0)
-                adv = batch.agent_advantages  # (B, n)
-
-                # Eq 4: one clipped ratio per agent
-                log_ratio = ev.agent_log_probs - batch.old_agent_log_probs
-                ratio = log_ratio.exp()
-                surrogate = th.min(ratio * adv, ratio.clamp(1 - clip, 1 + clip) * adv)
-                policy_loss = -(surrogate * alive).sum() / n_alive
-
-                # Eq 3: per-agent value loss
-                old_values = norm.normalize(batch.old_agent_values)
-                value_loss = (self._value_loss(ev.agent_values, old_values, norm.normalize(batch.agent_returns),
-                                               clip_vf) * alive).sum() / n_alive
-                entropy = (ev.agent_entropy * alive).sum() / n_alive
-                loss = policy_loss + self.vf_coef * value_loss - self.ent_coef * entropy
-
-                order_log_ratio = ev.order_log_prob - batch.old_order_log_probs
-                if policy.learns_order:
-                    # Eq 13: PPO clip on the order's Plackett-Luce probability, global advantage
-                    team_adv = (adv * alive).sum(-1) / alive.sum(-1).clamp_min(1.0)
-                    order_ratio = order_log_ratio.exp()
-                    rank_loss = -th.min(order_ratio * team_adv,
-                                        order_ratio.clamp(1 - clip_rank, 1 + clip_rank) * team_adv).mean()
-                    order_entropy = ev.order_entropy.mean()
-                    loss = loss + self.rank_coef * rank_loss - self.order_ent_coef * order_entropy
-                    log("rank_loss", rank_loss)
-                    log("order_entropy", order_entropy)
-                    log("order_clip_fraction", ((order_ratio - 1).abs() > clip_rank).float().mean())
-                if policy.role_encoder is not None and ev.roles is not None:
-                    # Eq 14: role regularisers
-                    distinct = policy.role_encoder.distinct_loss()
-                    consist = policy.role_encoder.consistency_loss(ev.roles)
-                    loss = loss + self.distinct_coef * distinct + self.consist_coef * consist
-                    log("distinct_loss", distinct)
-                    log("consist_loss", consist)
-
+                losses = self.compute_losses(batch, clip, clip_vf, clip_rank)
                 if not self.first_minibatch_deviation:
-                    with th.no_grad():
-                        self.first_minibatch_deviation = {
-                            "action_ratio": float(((log_ratio.exp() - 1).abs() * alive).max()),
-                            "order_ratio": float((order_log_ratio.exp() - 1).abs().max()),
-                            "value": float((ev.agent_values - old_values).abs().max()),
-                        }
-                with th.no_grad():
-                    approx_kl = float((((ratio - 1) - log_ratio) * alive).sum() / n_alive)
-                log("policy_loss", policy_loss)
-                log("value_loss", value_loss)
-                log("entropy_loss", -entropy)
-                log("approx_kl", approx_kl)
-                log("clip_fraction", (((ratio - 1).abs() > clip).float() * alive).sum() / n_alive)
-                log("loss", loss)
+                    self.first_minibatch_deviation = {
+                        "action_ratio": float(losses["max_action_ratio_dev"]),
+                        "order_ratio": float(losses["max_order_ratio_dev"]),
+                        "value": float(losses["max_value_dev"]),
+                    }
+                for name, value in losses.items():
+                    if not name.startswith("max_"):
+                        logs.setdefault(name, []).append(float(value.detach()))
+                approx_kl = float(losses["approx_kl"])
                 if self.target_kl is not None and approx_kl > 1.5 * self.target_kl:
                     continue_training = False
                     if self.verbose >= 1:
                         print(f"Early stopping at epoch {epoch} due to reaching max kl: {approx_kl:.2f}")
                     break
-
                 policy.optimizer.zero_grad()
-                loss.backward()
+                losses["loss"].backward()
                 th.nn.utils.clip_grad_norm_(policy.parameters(), self.max_grad_norm)
                 policy.optimizer.step()
             self._n_updates += 1
             if not continue_training:
                 break
 
+        alive = buffer.observations["alive"] > 0.5
         if self.normalize_values:
-            norm.update(th.as_tensor(buffer.agent_returns[buffer.observations["alive"] > 0.5], device=self.device))
+            policy.value_norm.update(th.as_tensor(buffer.agent_returns[alive], device=self.device))
+        logs["entropy_loss"] = [-v for v in logs.pop("entropy", [])]
         for name, values in logs.items():
             self.logger.record(f"train/{name}", float(np.mean(values)))
-        alive_flat = buffer.observations["alive"] > 0.5
         self.logger.record(
             "train/explained_variance",
-            explained_variance(buffer.agent_values[alive_flat].ravel(), buffer.agent_returns[alive_flat].ravel()),
+            explained_variance(buffer.agent_values[alive].ravel(), buffer.agent_returns[alive].ravel()),
         )
         if hasattr(policy.decoder.action_head, "log_std"):
-            self.logger.record("train/std", float(policy.decoder.action_head.log_std.exp().mean()))
+            self.logger.record("train/std", float(policy.decoder.action_head.log_std.detach().exp().mean()))
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/clip_range", clip)
         if clip_vf is not None:

@@ -1,0 +1,93 @@
+"""Shared fixtures: one torch thread, a tiny continuous multi-agent env, the algorithm list."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from pettingzoo.utils.env import ParallelEnv
+
+import envs
+from envs.joint import JointEnv
+from sb3_rpmat.presets import ALGOS
+
+#: every transformer preset (RPMAT, its ablations, MAT, PMAT)
+TRANSFORMER_PRESETS = [name for name, spec in ALGOS.items() if spec.algo.endswith(":RPMAT")]
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Tiny networks on 2 shared cores: one thread is faster and deterministic."""
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
+class ToyReach(ParallelEnv):
+    """Three agents with different observation and action sizes and continuous actions.
+
+    Agent ``i`` observes ``obs_sizes[i]`` uniform numbers and is rewarded for putting its first
+    action dimension on its first observation: team reward ``-mean_i (a_i[0] - o_i[0])^2``.
+    Episodes last ``episode_length`` steps (truncation).
+    """
+
+    metadata = {"name": "toy_reach_v0", "render_modes": []}
+
+    def __init__(self, episode_length: int = 5, obs_sizes=(3, 4, 3), act_sizes=(1, 2, 2)) -> None:
+        self.possible_agents = [f"agent_{i}" for i in range(len(obs_sizes))]
+        self.obs_sizes = dict(zip(self.possible_agents, obs_sizes))
+        self.act_sizes = dict(zip(self.possible_agents, act_sizes))
+        self.episode_length = episode_length
+        self.rng = np.random.default_rng()
+        self.agents: list[str] = []
+
+    @functools.lru_cache(maxsize=None)
+    def observation_space(self, agent: str) -> spaces.Box:
+        return spaces.Box(-1.0, 1.0, (self.obs_sizes[agent],), np.float32)
+
+    @functools.lru_cache(maxsize=None)
+    def action_space(self, agent: str) -> spaces.Box:
+        return spaces.Box(-1.0, 1.0, (self.act_sizes[agent],), np.float32)
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        self._obs = {a: self.rng.uniform(-1, 1, self.obs_sizes[a]).astype(np.float32) for a in self.agents}
+        return self._obs
+
+    def reset(self, seed=None, options=None):
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        self.agents = list(self.possible_agents)
+        self.t = 0
+        return self._observe(), {a: {} for a in self.agents}
+
+    def step(self, actions):
+        reward = -float(np.mean([(actions[a][0] - self._obs[a][0]) ** 2 for a in self.agents]))
+        self.t += 1
+        done = self.t >= self.episode_length
+        agents = list(self.agents)
+        obs = self._observe()
+        if done:
+            self.agents = []
+        return (
+            obs,
+            {a: reward for a in agents},
+            {a: False for a in agents},
+            {a: done for a in agents},
+            {a: {} for a in agents},
+        )
+
+
+def make_toy_reach(**kwargs) -> JointEnv:
+    return JointEnv(ToyReach(**kwargs))
+
+
+def make_order_game(**kwargs) -> JointEnv:
+    return envs.make_env("order_game", **{"n_agents": 3, "n_symbols": 3, "episode_length": 4, **kwargs})
+
+
+#: (name, factory) of a discrete and a continuous (heterogeneous, padded) test env
+TEST_ENVS = {"discrete": make_order_game, "continuous": make_toy_reach}

@@ -1,0 +1,86 @@
+"""Plackett-Luce over agent orders (Eq 11): normalisation, sampling, mode, entropy."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch as th
+from scipy import stats
+
+from sb3_rpmat.distributions import PlackettLuce, _all_permutations
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 5])
+def test_probabilities_sum_to_one(n):
+    th.manual_seed(n)
+    dist = PlackettLuce(th.randn(4, n) * 3)
+    perms = _all_permutations(n).unsqueeze(0).expand(4, -1, -1)
+    total = dist.log_prob(perms).exp().sum(-1)
+    assert th.allclose(total, th.ones(4), atol=1e-5)
+
+
+def test_log_prob_matches_product_formula():
+    logits = th.tensor([[0.3, -1.2, 2.0, 0.5]])
+    order = th.tensor([[2, 0, 3, 1]])
+    expected = 0.0
+    remaining = [0, 1, 2, 3]
+    for item in order[0].tolist():
+        weights = th.exp(logits[0, remaining])
+        expected += math.log(float(th.exp(logits[0, item]) / weights.sum()))
+        remaining.remove(item)
+    assert PlackettLuce(logits).log_prob(order).item() == pytest.approx(expected, abs=1e-5)
+
+
+def test_log_prob_is_stable_for_large_logits():
+    dist = PlackettLuce(th.tensor([[1000.0, -1000.0, 0.0]]))
+    lp = dist.log_prob(th.tensor([[0, 2, 1], [1, 2, 0]]).unsqueeze(0))
+    assert th.isfinite(lp[0, 0]) and lp[0, 0].item() == pytest.approx(0.0, abs=1e-4)
+    assert lp[0, 1].item() < -1000  # finite-or--inf, never NaN
+    assert not th.isnan(lp).any()
+
+
+def test_sample_frequencies_match_log_prob():
+    th.manual_seed(0)
+    n, draws = 4, 40_000
+    logits = th.tensor([1.5, 0.0, -0.5, 0.7])
+    dist = PlackettLuce(logits.expand(draws, n))
+    samples = dist.sample()
+    perms = _all_permutations(n)
+    codes = (samples * th.tensor([n**3, n**2, n, 1])).sum(-1)
+    perm_codes = (perms * th.tensor([n**3, n**2, n, 1])).sum(-1)
+    observed = np.array([(codes == c).sum().item() for c in perm_codes])
+    expected = PlackettLuce(logits[None]).log_prob(perms[None]).exp()[0].numpy() * draws
+    assert observed.sum() == draws  # every sample is a permutation
+    _, p_value = stats.chisquare(observed, expected)
+    assert p_value > 1e-3
+
+
+def test_mode_is_most_probable_permutation():
+    th.manual_seed(1)
+    for _ in range(10):
+        logits = th.randn(1, 5) * 2
+        dist = PlackettLuce(logits)
+        perms = _all_permutations(5)
+        probs = dist.log_prob(perms[None])[0]
+        assert th.equal(dist.mode()[0], perms[probs.argmax()])
+
+
+def test_chain_entropy_is_unbiased_estimate_of_exact():
+    th.manual_seed(2)
+    logits = th.randn(3, 5) * 1.5
+    dist = PlackettLuce(logits)
+    exact = dist.exact_entropy()
+    big = PlackettLuce(logits.repeat_interleave(4000, 0))
+    estimate = big.chain_entropy(big.sample()).view(3, 4000).mean(-1)
+    assert th.allclose(estimate, exact, atol=0.03)
+    uniform = PlackettLuce(th.zeros(1, 5)).exact_entropy()
+    assert uniform.item() == pytest.approx(math.log(120), abs=1e-4)
+
+
+def test_entropy_gradient_is_finite():
+    logits = th.randn(2, 8, requires_grad=True)
+    dist = PlackettLuce(logits)
+    dist.entropy(dist.sample()).sum().backward()  # n > 5: chain-rule estimate
+    assert th.isfinite(logits.grad).all()

@@ -1,0 +1,262 @@
+"""RPMAT policy + algorithm: rollout/training consistency, causality, KV cache, equivariance,
+gradient paths, save/load, determinism and per-agent GAE."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+from conftest import TEST_ENVS, TRANSFORMER_PRESETS, make_order_game
+from stable_baselines3 import PPO
+from stable_baselines3.common.utils import obs_as_tensor
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_rpmat import RPMAT, make_model
+from sb3_rpmat.nn.decoder import OrderedDecoder, from_order, to_order
+from sb3_rpmat.nn.role_encoder import RoleEncoder
+
+SMALL = dict(n_steps=16, batch_size=32, n_epochs=2, learning_rate=1e-3)
+SMALL_POLICY = dict(n_embd=32, history_len=4)
+
+
+def small_model(preset: str, env_kind: str = "discrete", seed: int = 0, n_envs: int = 2, **kwargs) -> RPMAT:
+    venv = DummyVecEnv([TEST_ENVS[env_kind]] * n_envs)
+    policy_kwargs = {**SMALL_POLICY, **kwargs.pop("policy_kwargs", {})}
+    return make_model(preset, venv, seed=seed, policy_kwargs=policy_kwargs, **{**SMALL, **kwargs})
+
+
+@pytest.mark.parametrize("env_kind", ["discrete", "continuous"])
+@pytest.mark.parametrize("preset", TRANSFORMER_PRESETS)
+def test_first_minibatch_ratios_are_one(preset, env_kind):
+    """Rollout and training compute the same log-probs, order log-probs and values."""
+    model = small_model(preset, env_kind, n_epochs=1, batch_size=32)
+    model.learn(32)
+    dev = model.first_minibatch_deviation
+    assert set(dev) == {"action_ratio", "order_ratio", "value"}
+    assert max(dev.values()) <= 1e-5, dev
+
+
+def test_consistency_check_detects_a_wrong_order():
+    """The ratio check is not vacuous: re-scoring in index order (PMAT's bug) breaks it."""
+    model = small_model("rpmat", n_epochs=1)
+    model.learn(32)  # fills the buffer
+    batch = next(model.rollout_buffer.get(32))
+    wrong = batch._replace(orders=th.arange(3).expand_as(batch.orders).contiguous())
+    losses = model.compute_losses(wrong, 0.2, None, 0.2)
+    assert float(losses["max_action_ratio_dev"]) > 1e-3
+
+
+def _decoder_inputs(discrete: bool, batch: int = 4, n: int = 5, dim: int = 3):
+    th.manual_seed(0)
+    o_hat = th.randn(batch, n, 32)
+    order = th.stack([th.randperm(n) for _ in range(batch)])
+    if discrete:
+        mask = (th.rand(batch, n, dim) > 0.3).float()
+        mask[..., 0] = 1.0
+    else:
+        mask = th.ones(batch, n, dim)
+        mask[:, 0, 1:] = 0.0  # agent 0 has one real dimension
+    return o_hat, order, mask
+
+
+@pytest.mark.parametrize("discrete", [True, False])
+def test_causality_later_actions_do_not_change_earlier_log_probs(discrete):
+    decoder = OrderedDecoder(3, discrete, n_embd=32, n_head=2, n_block=2)
+    o_hat, order, mask = _decoder_inputs(discrete)
+    actions = decoder.generate(o_hat, order, mask).actions
+    base, _ = decoder.evaluate(o_hat, order, actions, mask)
+    base_pos = to_order(base, order)
+    for k in range(order.shape[1] - 1):
+        changed = to_order(actions.clone(), order)
+        changed[:, k] = (changed[:, k] + 1) % 3 if discrete else changed[:, k] + 0.7
+        new, _ = decoder.evaluate(o_hat, order, from_order(changed, order), mask)
+        new_pos = to_order(new, order)
+        assert th.allclose(new_pos[:, :k], base_pos[:, :k], atol=1e-6)  # predecessors untouched
+        assert not th.allclose(new_pos[:, k + 1 :], base_pos[:, k + 1 :], atol=1e-4)  # successors see it
+
+
+@pytest.mark.parametrize("discrete", [True, False])
+def test_kv_cache_equals_full_recompute(discrete):
+    decoder = OrderedDecoder(3, discrete, n_embd=32, n_head=2, n_block=2)
+    o_hat, order, mask = _decoder_inputs(discrete)
+    th.manual_seed(7)
+    cached = decoder.generate(o_hat, order, mask, mode="cache")
+    th.manual_seed(7)
+    full = decoder.generate(o_hat, order, mask, mode="recompute")
+    assert th.allclose(cached.actions.float(), full.actions.float(), atol=1e-5)
+    assert th.allclose(cached.log_prob, full.log_prob, atol=1e-5)
+    # and both equal the teacher-forced pass used in training
+    teacher, _ = decoder.evaluate(o_hat, order, cached.actions, mask)
+    assert th.allclose(teacher, cached.log_prob, atol=1e-5)
+    # masked actions are never generated
+    if discrete:
+        chosen = mask.gather(-1, cached.actions.unsqueeze(-1))
+        assert (chosen == 1).all()
+
+
+@pytest.mark.parametrize("preset", ["rpmat", "pmat", "rpmat_fix"])
+def test_relabelling_agents_permutes_scores_and_actions(preset):
+    model = small_model(preset)
+    policy = model.policy
+    env = make_order_game()
+    obs, _ = env.reset(seed=3)
+    obs_t = obs_as_tensor({k: v[None] for k, v in obs.items()}, "cpu")
+    perm = th.tensor([2, 0, 1])
+    permuted = {k: v[:, perm] if k != "state" else v for k, v in obs_t.items()}
+    hist, length = policy.advance_history(None, None, obs_t["obs"], None)
+    hist_p, _ = policy.advance_history(None, None, permuted["obs"], None)
+    out = policy.act(obs_t, hist, length, deterministic=True)
+    out_p = policy.act(permuted, hist_p, length, deterministic=True)
+    assert th.allclose(out_p.scores, out.scores[:, perm], atol=1e-5)
+    assert th.equal(out_p.actions, out.actions[:, perm])
+    assert th.equal(perm[out_p.order], out.order)  # the same agents act in the same order
+
+
+def test_mat_fixed_order_is_not_equivariant_but_index_ordered():
+    model = small_model("mat")
+    obs = obs_as_tensor({k: v[None] for k, v in make_order_game().reset(seed=0)[0].items()}, "cpu")
+    out = model.policy.act(obs)
+    assert th.equal(out.order[0], th.arange(3))
+    assert model.policy.scorer is None and not model.policy.learns_order
+
+
+def _grad_norm(module: th.nn.Module) -> float:
+    return sum(float(p.grad.abs().sum()) for p in module.parameters() if p.grad is not None)
+
+
+def test_rank_loss_reaches_rgca_and_role_encoder_role_losses_reach_role_encoder():
+    model = small_model("rpmat")
+    model.learn(32)
+    policy = model.policy
+    batch = next(model.rollout_buffer.get(32))
+    losses = model.compute_losses(batch, 0.2, None, 0.2)
+    policy.zero_grad()
+    losses["rank_loss"].backward()
+    assert _grad_norm(policy.scorer) > 0
+    assert _grad_norm(policy.role_encoder.gru) > 0
+    assert _grad_norm(policy.decoder) == 0  # the order term does not train the decoder
+    for name in ("distinct_loss", "consist_loss"):
+        policy.zero_grad()
+        losses = model.compute_losses(batch, 0.2, None, 0.2)
+        losses[name].backward()
+        assert _grad_norm(policy.role_encoder) > 0, name
+        assert _grad_norm(policy.scorer) == 0 and _grad_norm(policy.decoder) == 0
+
+
+@pytest.mark.parametrize("preset,has_rank,has_roles", [
+    ("mat", False, False), ("mat_random", False, False), ("pmat", True, False),
+    ("rpmat_fix", True, False), ("rpmat_random", True, False), ("rpmat", True, True),
+])
+def test_loss_terms_per_preset(preset, has_rank, has_roles):
+    model = small_model(preset, n_epochs=1)
+    model.learn(32)
+    losses = model.compute_losses(next(model.rollout_buffer.get(32)), 0.2, None, 0.2)
+    assert ("rank_loss" in losses) == has_rank
+    assert ("distinct_loss" in losses) == ("consist_loss" in losses) == has_roles
+    logged = model.logger.name_to_value
+    assert ("train/rank_loss" in logged) == has_rank
+
+
+def test_role_history_restarts_at_episode_boundaries():
+    th.manual_seed(0)
+    encoder = RoleEncoder(obs_dim=6, n_roles=3, hidden=16)
+    history = th.randn(2, 5, 4, 6)
+    length = th.tensor([2, 2])
+    other = history.clone()
+    other[:, :3] = th.randn(2, 3, 4, 6)  # change everything before the episode started
+    a, b = encoder(history, length), encoder(other, length)
+    assert th.allclose(a.logits, b.logits, atol=1e-6)
+    longer = encoder(other, th.tensor([5, 5]))
+    assert not th.allclose(longer.logits, a.logits, atol=1e-3)
+
+
+def _episode_actions(model, env, seed: int, steps: int = 8) -> np.ndarray:
+    obs, _ = env.reset(seed=seed)
+    state, start, out = None, np.array([True]), []
+    for _ in range(steps):
+        action, state = model.predict(obs, state=state, episode_start=start, deterministic=True)
+        out.append(np.asarray(action, dtype=np.float64).ravel())
+        obs, _, terminated, truncated, _ = env.step(action)
+        start = np.array([terminated or truncated])
+        if start[0]:
+            obs, _ = env.reset()
+    return np.stack(out)
+
+
+@pytest.mark.parametrize("env_kind", ["discrete", "continuous"])
+def test_save_load_round_trip(tmp_path, env_kind):
+    model = small_model("rpmat", env_kind)
+    model.learn(32)
+    path = tmp_path / "model.zip"
+    model.save(path)
+    env = TEST_ENVS[env_kind]()
+    expected = _episode_actions(model, env, seed=5)
+    for loader in (RPMAT.load, PPO.load):
+        loaded = loader(path, device="cpu")
+        for (name, p), (_, q) in zip(model.policy.state_dict().items(), loaded.policy.state_dict().items()):
+            assert th.equal(p, q), name
+        np.testing.assert_allclose(_episode_actions(loaded, env, seed=5), expected, atol=1e-6)
+    resumed = RPMAT.load(path, env=DummyVecEnv([TEST_ENVS[env_kind]] * 2), device="cpu")
+    before = {k: v.clone() for k, v in resumed.policy.state_dict().items()}
+    steps = resumed.num_timesteps
+    resumed.learn(32, reset_num_timesteps=False)
+    assert resumed.num_timesteps == steps + 32
+    assert "train/rank_loss" in resumed.logger.name_to_value and "train/consist_loss" in resumed.logger.name_to_value
+    assert any(not th.equal(before[k], v) for k, v in resumed.policy.state_dict().items())
+
+
+def test_same_seed_same_training():
+    params = []
+    for _ in range(2):
+        model = small_model("rpmat", seed=11)
+        model.learn(64)
+        params.append(th.cat([p.detach().ravel() for p in model.policy.parameters()]))
+    assert th.equal(params[0], params[1])
+    other = small_model("rpmat", seed=12)
+    other.learn(64)
+    assert not th.equal(params[0], th.cat([p.detach().ravel() for p in other.policy.parameters()]))
+
+
+def test_per_agent_gae_matches_hand_written_loop():
+    model = small_model("rpmat", n_epochs=1, gamma=0.9, gae_lambda=0.8)
+    model.learn(32)
+    buf = model.rollout_buffer
+    # the buffer is flattened by get(); rebuild (T, E, n) views
+    T, E = buf.buffer_size, buf.n_envs
+    unflat = lambda x: x.reshape(E, T, *x.shape[1:]).swapaxes(0, 1)  # noqa: E731
+    values = unflat(buf.agent_values)
+    returns = unflat(buf.agent_returns)
+    advantages = returns - values
+    starts = buf.episode_starts
+    rewards = buf.agent_rewards
+    # the last step bootstraps from the rollout's final observation; check the T-1 steps before it
+    for e in range(E):
+        gae = np.zeros(buf.n_agents)
+        for t in reversed(range(T - 1)):
+            non_terminal = 1.0 - starts[t + 1, e]
+            delta = rewards[t, e] + 0.9 * values[t + 1, e] * non_terminal - values[t, e]
+            gae = delta + 0.9 * 0.8 * non_terminal * (gae if t < T - 2 else advantages[T - 1, e])
+            np.testing.assert_allclose(advantages[t, e], gae, rtol=1e-4, atol=1e-5)
+
+
+def test_value_norm_tracks_returns():
+    model = small_model("mat", n_epochs=1)
+    model.learn(32)
+    norm = model.policy.value_norm
+    buf = model.rollout_buffer
+    alive = buf.observations["alive"] > 0.5
+    assert float(norm.mean) == pytest.approx(float(buf.agent_returns[alive].mean()), abs=1e-5)
+    assert float(norm.var) == pytest.approx(float(buf.agent_returns[alive].var()), rel=1e-4)
+
+
+def test_bad_configuration_errors():
+    venv = DummyVecEnv([make_order_game])
+    with pytest.raises(ValueError, match="order must be one of"):
+        RPMAT("RPMATPolicy", venv, policy_kwargs=dict(order="sorted"))
+    with pytest.raises(ValueError, match="only shape a learned order"):
+        RPMAT("RPMATPolicy", venv, policy_kwargs=dict(order="fixed", roles="learned"))
+    with pytest.raises(ValueError, match="rank_coef"):
+        RPMAT("RPMATPolicy", venv, rank_coef=-1.0)
+    import gymnasium as gym
+    with pytest.raises(ValueError, match="joint env's Dict observation"):
+        RPMAT("RPMATPolicy", DummyVecEnv([lambda: gym.make("CartPole-v1")]))
