@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 import pytest
 import torch as th
@@ -39,22 +37,22 @@ class ToyReach(ParallelEnv):
 
     def __init__(self, episode_length: int = 5, obs_sizes=(3, 4, 3), act_sizes=(1, 2, 2)) -> None:
         self.possible_agents = [f"agent_{i}" for i in range(len(obs_sizes))]
-        self.obs_sizes = dict(zip(self.possible_agents, obs_sizes))
-        self.act_sizes = dict(zip(self.possible_agents, act_sizes))
+        self.observation_spaces = {
+            a: spaces.Box(-1.0, 1.0, (k,), np.float32) for a, k in zip(self.possible_agents, obs_sizes)
+        }
+        self.action_spaces = {a: spaces.Box(-1.0, 1.0, (k,), np.float32) for a, k in zip(self.possible_agents, act_sizes)}
         self.episode_length = episode_length
         self.rng = np.random.default_rng()
         self.agents: list[str] = []
 
-    @functools.lru_cache(maxsize=None)
     def observation_space(self, agent: str) -> spaces.Box:
-        return spaces.Box(-1.0, 1.0, (self.obs_sizes[agent],), np.float32)
+        return self.observation_spaces[agent]
 
-    @functools.lru_cache(maxsize=None)
     def action_space(self, agent: str) -> spaces.Box:
-        return spaces.Box(-1.0, 1.0, (self.act_sizes[agent],), np.float32)
+        return self.action_spaces[agent]
 
     def _observe(self) -> dict[str, np.ndarray]:
-        self._obs = {a: self.rng.uniform(-1, 1, self.obs_sizes[a]).astype(np.float32) for a in self.agents}
+        self._obs = {a: self.rng.uniform(-1, 1, self.observation_spaces[a].shape).astype(np.float32) for a in self.agents}
         return self._obs
 
     def reset(self, seed=None, options=None):
