@@ -37,10 +37,9 @@ class ToyReach(ParallelEnv):
 
     def __init__(self, episode_length: int = 5, obs_sizes=(3, 4, 3), act_sizes=(1, 2, 2)) -> None:
         self.possible_agents = [f"agent_{i}" for i in range(len(obs_sizes))]
-        self.observation_spaces = {
-            a: spaces.Box(-1.0, 1.0, (k,), np.float32) for a, k in zip(self.possible_agents, obs_sizes)
-        }
-        self.action_spaces = {a: spaces.Box(-1.0, 1.0, (k,), np.float32) for a, k in zip(self.possible_agents, act_sizes)}
+        box = lambda k: spaces.Box(-1.0, 1.0, (k,), np.float32)  # noqa: E731
+        self.observation_spaces = {a: box(k) for a, k in zip(self.possible_agents, obs_sizes)}
+        self.action_spaces = {a: box(k) for a, k in zip(self.possible_agents, act_sizes)}
         self.episode_length = episode_length
         self.rng = np.random.default_rng()
         self.agents: list[str] = []
@@ -52,7 +51,8 @@ class ToyReach(ParallelEnv):
         return self.action_spaces[agent]
 
     def _observe(self) -> dict[str, np.ndarray]:
-        self._obs = {a: self.rng.uniform(-1, 1, self.observation_spaces[a].shape).astype(np.float32) for a in self.agents}
+        shapes = {a: self.observation_spaces[a].shape for a in self.agents}
+        self._obs = {a: self.rng.uniform(-1, 1, shape).astype(np.float32) for a, shape in shapes.items()}
         return self._obs
 
     def reset(self, seed=None, options=None):
