@@ -121,9 +121,7 @@ def _resolve(entry: EnvEntry) -> Callable[..., Any]:
     try:
         return getattr(module, fn_name)
     except AttributeError:
-        raise AttributeError(
-            f"environment {entry.name!r}: {module_name} has no function {fn_name!r}."
-        ) from None
+        raise AttributeError(f"environment {entry.name!r}: {module_name} has no function {fn_name!r}.") from None
 
 
 def _check_kwargs(name: str, factory: Callable[..., Any], kwargs: Mapping[str, Any]) -> None:
@@ -193,9 +191,7 @@ for _name, _scenario, _conf, _desc in (
     register_env(_name, _MAMUJOCO, _desc, kwargs={"scenario": _scenario, "agent_conf": _conf})
 
 register_env("spread", "envs.mpe:make_spread", "MPE simple_spread_v3, 3 agents, discrete actions")
-register_env(
-    "order_game", "envs.order_game:make_order_game", "the order game: only leader-first play scores 1"
-)
+register_env("order_game", "envs.order_game:make_order_game", "the order game: only leader-first play scores 1")
 
 for _name, _scenario in (
     ("grf_3v1", "academy_3_vs_1_with_keeper"),
@@ -210,11 +206,5 @@ for _name, _scenario in (
         extra="football",
     )
 
-for _name, _scenario in (("smax_3s5z_vs_3s6z", "3s5z_vs_3s6z"), ("smax_3m", "3m"), ("smax_2s3z", "2s3z")):
-    register_env(
-        _name,
-        "envs.smax:make_smax",
-        f"SMAX (JaxMARL) {_scenario}",
-        kwargs={"scenario": _scenario},
-        extra="smax",
-    )
+for _name, _map in (("smax_3s5z_vs_3s6z", "3s5z_vs_3s6z"), ("smax_3m", "3m"), ("smax_2s3z", "2s3z")):
+    register_env(_name, "envs.smax:make_smax", f"SMAX (JaxMARL) {_map}", kwargs={"map_name": _map}, extra="smax")
