@@ -74,9 +74,7 @@ class JointEnv(gymnasium.Env):
             )
         for attr in ("possible_agents", "reset", "step", "observation_space", "action_space"):
             if not hasattr(par_env, attr):
-                raise TypeError(
-                    f"JointEnv needs a PettingZoo ParallelEnv; {type(par_env).__name__} has no `{attr}`."
-                )
+                raise TypeError(f"JointEnv needs a PettingZoo ParallelEnv; {type(par_env).__name__} has no `{attr}`.")
         self.par_env = par_env
         self.agents: list[str] = list(par_env.possible_agents)
         self.n_agents = n = len(self.agents)
@@ -104,9 +102,9 @@ class JointEnv(gymnasium.Env):
         self._fast_obs = not any(self._has_mask_obs) and all(
             isinstance(s, spaces.Box) and len(s.shape) == 1 for s in self._obs_spaces
         )
-        self._flat_dest = np.concatenate(
-            [i * self.obs_dim + np.arange(d) for i, d in enumerate(self.obs_dims)]
-        ).astype(np.intp)
+        self._flat_dest = np.concatenate([i * self.obs_dim + np.arange(d) for i, d in enumerate(self.obs_dims)]).astype(
+            np.intp
+        )
 
         # ---- actions
         act_spaces = [par_env.action_space(a) for a in self.agents]
@@ -182,13 +180,9 @@ class JointEnv(gymnasium.Env):
     @noop_action.setter
     def noop_action(self, value: int | Sequence[int]) -> None:
         scalar = isinstance(value, (int, np.integer))
-        per_agent = (
-            [int(value)] * self.n_agents if isinstance(value, (int, np.integer)) else [int(v) for v in value]
-        )
+        per_agent = [int(value)] * self.n_agents if isinstance(value, (int, np.integer)) else [int(v) for v in value]
         if len(per_agent) != self.n_agents:
-            raise ValueError(
-                f"noop_action needs one entry per agent ({self.n_agents}), got {len(per_agent)}."
-            )
+            raise ValueError(f"noop_action needs one entry per agent ({self.n_agents}), got {len(per_agent)}.")
         if self.discrete:
             for a, v, d in zip(self.agents, per_agent, self.act_dims):
                 if not 0 <= v < d:
@@ -238,14 +232,10 @@ class JointEnv(gymnasium.Env):
         obs = self._build_obs(obs_d, info_d or {}, live)
         return obs, self._merge_info(info_d or {}, live)
 
-    def step(
-        self, action: np.ndarray
-    ) -> tuple[dict[str, np.ndarray], SupportsFloat, bool, bool, dict[str, Any]]:
+    def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], SupportsFloat, bool, bool, dict[str, Any]]:
         """Step every live agent with its slice of the joint ``action``."""
         if self._needs_reset:
-            raise RuntimeError(
-                "JointEnv.step() called before reset() or after the episode ended; call reset()."
-            )
+            raise RuntimeError("JointEnv.step() called before reset() or after the episode ended; call reset().")
         par = self.par_env
         live = list(par.agents)
         env_actions = self._to_env_actions(action, live)
@@ -315,13 +305,10 @@ class JointEnv(gymnasium.Env):
                 j = int(act[i])
                 if j >= self.act_dims[i] or j < 0:
                     if not 0 <= j < self.n_actions:
-                        raise ValueError(
-                            f"JointEnv: action {j} of agent {a!r} is outside [0, {self.n_actions})."
-                        )
+                        raise ValueError(f"JointEnv: action {j} of agent {a!r} is outside [0, {self.n_actions}).")
                     if self.invalid_action == "raise":
                         raise ValueError(
-                            f"JointEnv: action {j} of agent {a!r} is outside its "
-                            f"Discrete({self.act_dims[i]})."
+                            f"JointEnv: action {j} of agent {a!r} is outside its Discrete({self.act_dims[i]})."
                         )
                     j = self._noops[i]
                 out[a] = self._act_starts[i] + j
@@ -329,9 +316,7 @@ class JointEnv(gymnasium.Env):
         cont: np.ndarray = np.asarray(action, dtype=np.float32)
         if cont.shape != (n, self.n_actions):
             if cont.size != n * self.n_actions:
-                raise ValueError(
-                    f"JointEnv: expected actions of shape {(n, self.n_actions)}, got {np.shape(action)}."
-                )
+                raise ValueError(f"JointEnv: expected actions of shape {(n, self.n_actions)}, got {np.shape(action)}.")
             cont = cont.reshape(n, self.n_actions)
         out = {}
         for a in live:
@@ -385,9 +370,7 @@ class JointEnv(gymnasium.Env):
         if self._state_mode == "env":
             state = np.array(self.par_env.state(), dtype=np.float32).reshape(-1)  # (state_dim,)
             if state.shape[0] != self.state_dim:
-                raise ValueError(
-                    f"JointEnv: state() returned {state.shape[0]} values, expected {self.state_dim}."
-                )
+                raise ValueError(f"JointEnv: state() returned {state.shape[0]} values, expected {self.state_dim}.")
         else:
             state = np.ascontiguousarray(obs[:, : self.max_local]).reshape(-1)
         if self.check_finite:

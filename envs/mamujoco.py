@@ -152,4 +152,7 @@ def make_mamujoco(
     state_dim = int(np.prod(env.single_agent_env.observation_space.shape or (0,)))
     env.state_space = spaces.Box(-np.inf, np.inf, (state_dim,), dtype=np.float64)
     env.render_mode = render_mode
+    fps = env.single_agent_env.metadata.get("render_fps")
+    if fps is not None:
+        env.metadata = {**env.metadata, "render_fps": fps}
     return env
