@@ -1,11 +1,21 @@
 """Steps per second of a raw PettingZoo env and of the same env behind :class:`envs.JointEnv`.
 
-Both envs are built by the registry from the same factory and seed and are driven by the
-same pre-drawn random actions, so they follow the same trajectory (the script checks the
-rewards agree). The two are stepped in interleaved chunks to share the machine's noise, and
-resets are timed in both. The raw loop builds the per-agent action dict of the live agents,
-the least a user of the raw env does. For MaMuJoCo the raw env is gymnasium-robotics'
-own ``MultiAgentMujocoEnv`` (the registry's subclass only differs in a cheaper ``state()``).
+All envs are built from the same registry entry and seed and driven by the same pre-drawn
+random actions, so they follow the same trajectory (the script checks that the rewards
+agree). They are stepped in interleaved chunks, in rotating order, so they share the
+machine's load; resets are timed too. A raw loop builds the per-agent action dict of the live
+agents, the least a user of the raw env does.
+
+Rows:
+
+* ``raw``: the PettingZoo env as its package ships it (for MaMuJoCo gymnasium-robotics' own
+  ``MultiAgentMujocoEnv``);
+* ``registry raw`` (MaMuJoCo only): the parallel env the registry builds, which reuses the
+  single-agent observation for ``state()`` and the agents' observations;
+* ``joint``: ``envs.make_env(name)``, i.e. ``JointEnv`` around the registry's env.
+
+``ratio`` is joint / raw steps per second; ``wrapper_ratio`` is joint / registry raw (the
+``JointEnv`` overhead alone).
 
     python benchmarks/env_throughput.py --env ant8x1 --steps 5000
 
@@ -19,6 +29,7 @@ import json
 import platform
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,25 +40,26 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "env_throughput.json"
+Runner = Callable[[int, int], tuple[float, list[float]]]
 
 
 @dataclass
 class Args:
     env: str = "ant8x1"  # registered env name (see envs.list_envs())
-    steps: int = 5000  # steps timed for each of the two envs
+    steps: int = 5000  # steps timed for each env
     chunks: int = 20  # interleaved chunks the steps are split into
     seed: int = 0  # seed of the envs and of the random actions
     out: str = str(RESULTS)  # JSON file to update ("" to skip writing)
 
 
-def raw_env(name: str) -> Any:
-    """The baseline: the registry's parallel env, with MaMuJoCo as gymnasium-robotics ships it."""
+def upstream_env(name: str) -> Any | None:
+    """The env as its package ships it, where the registry's differs (MaMuJoCo), else None."""
     entry = envs.get_entry(name)
     if entry.factory == "envs.mamujoco:make_mamujoco":
         from envs.mamujoco import make_mamujoco
 
-        return make_mamujoco(**entry.kwargs, keep_state=False)
-    return envs.make_env(name).par_env
+        return make_mamujoco(**entry.kwargs, fast=False)
+    return None
 
 
 def random_actions(joint: envs.JointEnv, steps: int, seed: int) -> np.ndarray:
@@ -61,11 +73,10 @@ def random_actions(joint: envs.JointEnv, steps: int, seed: int) -> np.ndarray:
     return rng.uniform(low, high, size=(steps, n, a)).astype(np.float32)
 
 
-def raw_runner(par: Any, joint: envs.JointEnv, actions: np.ndarray, seed: int):
-    """A function ``run(start, stop) -> (seconds, rewards)`` stepping the raw parallel env."""
-    agents, dims = joint.agents, joint.act_dims
-    starts = getattr(joint, "_act_starts", [0] * len(agents))
-    slices = [(a, i, d, s) for i, (a, d, s) in enumerate(zip(agents, dims, starts))]
+def raw_runner(par: Any, joint: envs.JointEnv, actions: np.ndarray, seed: int) -> Runner:
+    """``run(start, stop) -> (seconds, team rewards)`` stepping a raw parallel env."""
+    starts = getattr(joint, "_act_starts", [0] * joint.n_agents)
+    slices = [(a, i, d, s) for i, (a, d, s) in enumerate(zip(joint.agents, joint.act_dims, starts))]
     discrete = joint.discrete
     par.reset(seed=seed)
 
@@ -80,7 +91,7 @@ def raw_runner(par: Any, joint: envs.JointEnv, actions: np.ndarray, seed: int):
             else:
                 d = {a: act[i, :n] for a, i, n, _ in slices if a in live}
             _, rew, _, _, _ = par.step(d)
-            rewards.append(float(next(iter(rew.values()))) if rew else 0.0)
+            rewards.append(float(np.mean([rew[a] for a in d])) if d else 0.0)  # the joint env's "mean"
             if not par.agents:
                 par.reset()
         return time.perf_counter() - t0, rewards
@@ -88,8 +99,8 @@ def raw_runner(par: Any, joint: envs.JointEnv, actions: np.ndarray, seed: int):
     return run
 
 
-def joint_runner(joint: envs.JointEnv, actions: np.ndarray, seed: int):
-    """A function ``run(start, stop) -> (seconds, rewards)`` stepping the JointEnv."""
+def joint_runner(joint: envs.JointEnv, actions: np.ndarray, seed: int) -> Runner:
+    """``run(start, stop) -> (seconds, team rewards)`` stepping the JointEnv."""
     joint.reset(seed=seed)
 
     def run(start: int, stop: int) -> tuple[float, list[float]]:
@@ -106,52 +117,53 @@ def joint_runner(joint: envs.JointEnv, actions: np.ndarray, seed: int):
 
 
 def measure(env: str, steps: int, chunks: int = 20, seed: int = 0) -> dict[str, Any]:
-    """Time ``steps`` raw and ``steps`` joint steps of ``env`` in interleaved chunks."""
+    """Time ``steps`` steps of each row's env for ``env``, in interleaved chunks."""
     joint = envs.make_env(env)
-    par = raw_env(env)
     actions = random_actions(joint, steps, seed)
-    run_raw = raw_runner(par, joint, actions, seed)
-    run_joint = joint_runner(joint, actions, seed)
+    upstream = upstream_env(env)
+    registry_raw = envs.make_env(env).par_env
+    built = {"raw": upstream if upstream is not None else registry_raw}
+    if upstream is not None:
+        built["registry_raw"] = registry_raw
+    runners: dict[str, Runner] = {k: raw_runner(p, joint, actions, seed) for k, p in built.items()}
+    runners["joint"] = joint_runner(joint, actions, seed)
+    names = list(runners)
+    seconds = {k: np.zeros(chunks) for k in names}
+    rewards: dict[str, list[float]] = {k: [] for k in names}
     bounds = np.linspace(0, steps, chunks + 1).astype(int)
-    t_raw, t_joint = np.zeros(chunks), np.zeros(chunks)
-    r_raw: list[float] = []
-    r_joint: list[float] = []
     for c in range(chunks):
-        lo, hi = int(bounds[c]), int(bounds[c + 1])
-        first_raw = c % 2 == 0
-        for is_raw in (first_raw, not first_raw):
-            if is_raw:
-                t_raw[c], rew = run_raw(lo, hi)
-                r_raw += rew
-            else:
-                t_joint[c], rew = run_joint(lo, hi)
-                r_joint += rew
-    same = bool(np.allclose(r_raw, r_joint))
-    joint.close()
-    par.close()
-    return {
-        "env": env,
-        "steps": steps,
-        "chunks": chunks,
-        "raw_steps_per_s": steps / t_raw.sum(),
-        "joint_steps_per_s": steps / t_joint.sum(),
-        # joint rate / raw rate over all steps, and the median over chunks (robust to load bursts)
-        "ratio": float(t_raw.sum() / t_joint.sum()),
-        "ratio_median_chunk": float(np.median(t_raw / t_joint)),
-        "same_rewards": same,
-        "python": platform.python_version(),
-        "machine": platform.machine(),
-        "time": time.strftime("%Y-%m-%d %H:%M:%S"),
-    }
+        for k in names[c % len(names) :] + names[: c % len(names)]:  # rotate who goes first
+            seconds[k][c], rew = runners[k](int(bounds[c]), int(bounds[c + 1]))
+            rewards[k] += rew
+    for p in (*built.values(), joint):
+        p.close()
+    res: dict[str, Any] = {"env": env, "steps": steps, "chunks": chunks}
+    for k in names:
+        res[f"{k}_steps_per_s"] = steps / seconds[k].sum()
+    # rate ratios over all steps, and the median over chunks (robust to load bursts)
+    base = "registry_raw" if upstream is not None else "raw"
+    res["ratio"] = float(seconds["raw"].sum() / seconds["joint"].sum())
+    res["ratio_median_chunk"] = float(np.median(seconds["raw"] / seconds["joint"]))
+    res["wrapper_ratio"] = float(seconds[base].sum() / seconds["joint"].sum())
+    res["wrapper_ratio_median_chunk"] = float(np.median(seconds[base] / seconds["joint"]))
+    res["same_rewards"] = all(np.allclose(rewards[k], rewards["joint"]) for k in names)
+    res.update(python=platform.python_version(), machine=platform.machine(), time=time.strftime("%Y-%m-%d %H:%M:%S"))
+    return res
 
 
 def main(args: Args) -> dict[str, Any]:
     res = measure(args.env, args.steps, args.chunks, args.seed)
-    print(f"{'env':<16}{'raw steps/s':>14}{'joint steps/s':>16}{'ratio':>8}{'median':>8}  same rewards")
+    print(f"{args.env}: {args.steps} random-action steps per env, {args.chunks} interleaved chunks")
+    print(f"{'':<14}{'steps/s':>10}")
+    for k in ("raw", "registry_raw", "joint"):
+        if f"{k}_steps_per_s" in res:
+            print(f"{k:<14}{res[f'{k}_steps_per_s']:>10,.0f}")
+    print(f"joint / raw          {res['ratio']:.3f} (median over chunks {res['ratio_median_chunk']:.3f})")
     print(
-        f"{res['env']:<16}{res['raw_steps_per_s']:>14,.0f}{res['joint_steps_per_s']:>16,.0f}"
-        f"{res['ratio']:>8.3f}{res['ratio_median_chunk']:>8.3f}  {res['same_rewards']}"
+        f"joint / registry raw {res['wrapper_ratio']:.3f} (median over chunks "
+        f"{res['wrapper_ratio_median_chunk']:.3f})  [JointEnv overhead alone]"
     )
+    print(f"same rewards: {res['same_rewards']}")
     if args.out:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -164,7 +176,7 @@ def main(args: Args) -> dict[str, Any]:
 
 def parse_args(argv: list[str] | None = None) -> Args:
     defaults = Args()
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     p.add_argument("--env", default=defaults.env, help="registered env name (envs.list_envs())")
     p.add_argument("--steps", type=int, default=defaults.steps, help="steps timed per env")
     p.add_argument("--chunks", type=int, default=defaults.chunks, help="interleaved chunks")

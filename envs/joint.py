@@ -15,6 +15,21 @@ round trip), with arrays laid out once at construction:
 
 Actions are ``MultiDiscrete([A] * n_agents)`` (discrete) or ``Box(n_agents, act_dim)``
 (continuous), where ``A``/``act_dim`` is the largest agent's size.
+
+Episode rules:
+
+* An agent that leaves before the end (terminated or truncated on its own) gets a zero local
+  observation (its one-hot id stays), ``alive = 0`` and, when discrete, only its no-op; its
+  action is not sent to the env any more and its reward counts as 0 in ``agent_rewards``.
+* The joint episode ends when ``par_env.agents`` is empty. At that last step the agents that
+  were still in keep their final observation and ``alive = 1`` (so a truncated episode can be
+  bootstrapped from it). ``terminated`` is True when any of them ended by termination, else
+  ``truncated`` is True (time limit); they are never both True.
+* ``state``: ``par_env.state()`` is used when the env has a Box ``state_space`` or a
+  ``state()`` that answers before the first reset; otherwise the padded observations.
+* ``info``: the keys of the agents' infos (env-level facts such as ``leader``, ``won``,
+  ``score``, MaMuJoCo's ``x_position``), the first live agent's value winning when they
+  differ, without ``action_mask``; plus ``agent_rewards`` ``(n_agents,)``.
 """
 
 from __future__ import annotations

@@ -38,22 +38,46 @@ class _KeepObs(gymnasium.Wrapper):
 
 
 class MaMuJoCoEnv(MultiAgentMujocoEnv):
-    """``MultiAgentMujocoEnv`` whose ``state()`` reuses the observation the step computed.
+    """``MultiAgentMujocoEnv`` that reuses the single-agent observation each step computes.
 
-    Upstream ``state()`` recomputes the single-agent observation (≈10 µs for Ant, a few per
-    cent of a step); here it is the same array, kept from the last ``step``/``reset``.
+    Upstream, every step builds the single-agent observation (and drops it), then builds each
+    agent's observation again joint by joint (≈190 µs of a ≈450 µs Ant 8x1 step), and
+    ``state()`` builds the single-agent observation a third time. Here the observation of the
+    last ``step``/``reset`` is kept: ``state()`` returns it and, with ``slice_obs``, each
+    agent's observation is cut out of it with upstream's own index map
+    (``observation_factorization``). That is exact only where the per-agent observation items
+    are plain copies of single-agent observation items: Ant and HalfCheetah with the default
+    env options, checked against upstream by the tests. :func:`make_mamujoco` enables it there
+    only.
+
+    :param slice_obs: cut the agents' observations out of the single-agent observation
     """
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, slice_obs: bool = False, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self._keep = _KeepObs(self.single_agent_env)  # type: ignore[has-type]
         self.single_agent_env = self._keep
+        mapping = self.observation_factorization if slice_obs else None
+        self._obs_index: dict[str, np.ndarray] | None = None
+        if mapping is not None:
+            self._obs_index = {a: np.asarray(mapping[a], dtype=np.intp) for a in self.possible_agents}
+
+    def _get_obs(self) -> dict[str, np.ndarray]:
+        full = self._keep.last_obs
+        if self._obs_index is None or full is None:
+            return super()._get_obs()
+        return {a: full[idx] for a, idx in self._obs_index.items()}
 
     def state(self) -> np.ndarray:
-        obs = self._keep.last_obs
-        if obs is None:  # before the first reset
+        full = self._keep.last_obs
+        if full is None:  # before the first reset
             return super().state()
-        return np.array(obs)
+        return np.array(full)
+
+
+# Scenarios whose per-agent observations are exact slices of the single-agent observation
+# (with default env options): MaMuJoCoEnv(slice_obs=True) is used for them.
+SLICEABLE = frozenset({"Ant", "HalfCheetah"})
 
 
 def _one_joint_per_agent(scenario: str, base_conf: str) -> Callable[[], dict[str, Any]]:
@@ -100,7 +124,7 @@ def _check_mujoco_kwargs(scenario: str, kwargs: dict[str, Any]) -> None:
     named |= {"max_episode_steps"}  # taken by gymnasium.make
     bad = sorted(set(kwargs) - named)
     if bad:
-        accepted = ["agent_conf", "agent_obsk", "keep_state", "render_mode", "scenario"] + sorted(named)
+        accepted = ["agent_conf", "agent_obsk", "fast", "render_mode", "scenario"] + sorted(named)
         raise TypeError(f"MaMuJoCo {scenario}: unexpected keyword argument(s) {bad}; accepted: {accepted}")
 
 
@@ -109,7 +133,7 @@ def make_mamujoco(
     agent_conf: str = "8x1",
     agent_obsk: int = 1,
     render_mode: str | None = None,
-    keep_state: bool = True,
+    fast: bool = True,
     **mujoco_kwargs: Any,
 ) -> Any:
     """Build a MaMuJoCo parallel env.
@@ -120,8 +144,10 @@ def make_mamujoco(
     :param agent_obsk: observation depth: 0 = own joints, 1 = plus neighbouring joints, ...
     :param render_mode: ``"rgb_array"``, ``"depth_array"``, ``"human"`` or ``None``
         (headless rendering needs ``MUJOCO_GL=egl``)
-    :param keep_state: build :class:`MaMuJoCoEnv` (``state()`` reuses the step's observation);
-        ``False`` builds the upstream ``MultiAgentMujocoEnv`` (the benchmark's baseline)
+    :param fast: build :class:`MaMuJoCoEnv` (``state()`` reuses the step's observation and,
+        for the :data:`SLICEABLE` scenarios without ``mujoco_kwargs``, the agents' observations
+        are sliced from it: same values, about 1.6x the steps per second on Ant 8x1);
+        ``False`` builds upstream's ``MultiAgentMujocoEnv`` (the benchmark's baseline)
     :param mujoco_kwargs: passed to the Gymnasium MuJoCo env (e.g. ``ctrl_cost_weight``)
     :return: a :class:`MaMuJoCoEnv` (PettingZoo ``ParallelEnv``) with ``state_space`` and
         ``render_mode`` set
@@ -132,15 +158,13 @@ def make_mamujoco(
     builder = CUSTOM_PARTITIONS.get((scenario, agent_conf))
     factorization = builder() if builder is not None else None
     try:
-        cls = MaMuJoCoEnv if keep_state else MultiAgentMujocoEnv
-        env = cls(
-            scenario,
-            agent_conf,
-            agent_obsk=int(agent_obsk),
-            agent_factorization=factorization,
-            render_mode=render_mode,
-            **mujoco_kwargs,
-        )
+        args = (scenario, agent_conf)
+        kwargs = dict(agent_obsk=int(agent_obsk), agent_factorization=factorization, render_mode=render_mode)
+        if fast:
+            slice_obs = scenario in SLICEABLE and not mujoco_kwargs
+            env = MaMuJoCoEnv(*args, slice_obs=slice_obs, **kwargs, **mujoco_kwargs)
+        else:
+            env = MultiAgentMujocoEnv(*args, **kwargs, **mujoco_kwargs)
     except Exception as exc:
         if "UNKNOWN partitioning" in str(exc):
             custom = sorted(c for s, c in CUSTOM_PARTITIONS if s == scenario)

@@ -25,7 +25,9 @@ Expected reward per step (n agents, k symbols), for a policy that plays each cas
   before it" makes everybody after the leader right, while the ``p-1`` agents before it can
   only guess (they have seen nothing about the target). That is ``n-p+1 + (p-1)/k`` right
   agents, and averaging over ``p`` gives the value above; no policy does better, since agents
-  before the leader can only guess. n = 2, k = 4: 0.8125 (order-blind 0.625).
+  before the leader can only guess. n = 2, k = 4: 0.8125 (order-blind 0.625). For n = 2 the
+  tests check, by enumerating every deterministic policy, that this and the order-blind value
+  are the optima.
 * **A uniformly random order**, resampled every step independently of the observations: the
   same value as a fixed order. The leader's position is again uniform and the same "copy
   the agent before you" rule is optimal; it only needs each agent to see the action just

@@ -217,6 +217,17 @@ def test_register_env_validates_and_lazy_string_factory() -> None:
         del registry_mod._REGISTRY["_toy"]
 
 
+def test_factory_returning_a_joint_env_is_configured() -> None:
+    envs.register_env("_joint", lambda: JointEnv(ToyEnv(discrete=False)))
+    try:
+        env = make_env("_joint", team_reward="sum", check_finite=False)
+        assert env.team_reward == "sum" and env.check_finite is False
+        env.reset()
+        assert env.step(np.zeros((3, 3), dtype=np.float32))[1] == pytest.approx(6.0)
+    finally:
+        del registry_mod._REGISTRY["_joint"]
+
+
 def test_gymnasium_id() -> None:
     env = gymnasium.make("rpmat/order_game-v0", n_agents=2)
     obs, _ = env.reset(seed=0)
@@ -228,7 +239,7 @@ def test_ant8x1_padding_ids_and_raw_equality() -> None:
     from envs.mamujoco import make_mamujoco
 
     env = make_env("ant8x1")
-    raw = make_mamujoco("Ant", "8x1", keep_state=False)  # gymnasium-robotics' own env
+    raw = make_mamujoco("Ant", "8x1", fast=False)  # gymnasium-robotics' own env
     assert env.n_agents == 8 and env.obs_dims == [29, 32] * 4 and env.act_dims == [1] * 8
     assert env.observation_space["obs"].shape == (8, 32 + 8)
     assert env.observation_space["state"].shape == (105,)
@@ -253,6 +264,39 @@ def test_ant8x1_padding_ids_and_raw_equality() -> None:
         assert "x_position" in info  # env-level info kept
     env.close()
     raw.close()
+
+
+@pytest.mark.parametrize(
+    "name, kwargs",
+    [
+        ("ant8x1", {}),
+        ("ant8x1", {"agent_obsk": 2}),
+        ("ant4x2", {}),
+        ("ant2x4", {"agent_obsk": 0}),
+        ("halfcheetah6x1", {}),
+        ("halfcheetah2x3", {}),
+        ("ant4x2", {"contact_force_range": (-3.0, 3.0)}),  # env options: upstream obs path
+    ],
+)
+def test_fast_mamujoco_matches_upstream(name: str, kwargs: dict) -> None:
+    """The registry's MaMuJoCo env (state and local obs reused/sliced) equals upstream's."""
+    from envs.mamujoco import make_mamujoco
+
+    entry = envs.get_entry(name)
+    fast = make_mamujoco(**entry.kwargs, **kwargs)
+    slow = make_mamujoco(**entry.kwargs, **kwargs, fast=False)
+    assert fast._obs_index is None if kwargs.get("contact_force_range") else fast._obs_index is not None
+    o_fast, _ = fast.reset(seed=3)
+    o_slow, _ = slow.reset(seed=3)
+    rng = np.random.default_rng(1)
+    for t in range(60):
+        for a in slow.possible_agents:
+            np.testing.assert_array_equal(o_fast[a], o_slow[a], err_msg=f"{a} step {t}")
+        np.testing.assert_array_equal(fast.state(), slow.state())
+        acts = {a: rng.uniform(-1, 1, slow.action_space(a).shape).astype(np.float32) for a in slow.agents}
+        o_fast, r_fast, *_ = fast.step(acts)
+        o_slow, r_slow, *_ = slow.step(acts)
+        assert r_fast == r_slow
 
 
 # ----------------------------------------------------------------------------- heterogeneous agents
