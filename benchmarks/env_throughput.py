@@ -125,8 +125,15 @@ def measure(env: str, steps: int, chunks: int = 20, seed: int = 0) -> dict[str, 
     built = {"raw": upstream if upstream is not None else registry_raw}
     if upstream is not None:
         built["registry_raw"] = registry_raw
-    runners: dict[str, Runner] = {k: raw_runner(p, joint, actions, seed) for k, p in built.items()}
-    runners["joint"] = joint_runner(joint, actions, seed)
+
+    def make_runners() -> dict[str, Runner]:
+        out = {k: raw_runner(p, joint, actions, seed) for k, p in built.items()}
+        out["joint"] = joint_runner(joint, actions, seed)
+        return out
+
+    for run in make_runners().values():  # warm-up (JIT-compiled envs such as SMAX), untimed
+        run(0, min(2, steps))
+    runners = make_runners()  # reset with the seed again: all start the same trajectory
     names = list(runners)
     seconds = {k: np.zeros(chunks) for k in names}
     rewards: dict[str, list[float]] = {k: [] for k in names}
