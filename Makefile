@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 TORCH ?= torch==2.13.0
 PYTEST_ARGS ?= -m "not slow"
 
-.PHONY: install test test-all slow lint type check bench train clean
+.PHONY: install extras test test-all slow lint type check bench train clean
 
 $(BIN)/.installed: setup.cfg pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -15,6 +15,9 @@ $(BIN)/.installed: setup.cfg pyproject.toml
 	touch $@
 
 install: $(BIN)/.installed
+
+extras: install  ## Google Research Football (Debian packages + cached C++ build) and SMAX (jaxmarl)
+	. $(BIN)/activate && bash scripts/install_football.sh && bash scripts/install_smax.sh
 
 test: install  ## the default suite (minutes on 2 cores)
 	$(BIN)/python -m pytest -n 2 $(PYTEST_ARGS)
