@@ -26,6 +26,8 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import DictRolloutBuffer
 from stable_baselines3.common.type_aliases import TensorDict
 
+from sb3_rpmat.policies import space_shape
+
 
 class RPMATRolloutSamples(NamedTuple):
     observations: TensorDict
@@ -60,7 +62,7 @@ class RPMATRolloutBuffer(DictRolloutBuffer):
         history_len: int = 0,
         role_dim: int = 0,
     ) -> None:
-        self.n_agents, self.agent_obs_dim = observation_space["obs"].shape
+        self.n_agents, self.agent_obs_dim = space_shape(observation_space["obs"])
         self.history_len = history_len
         self.role_dim = role_dim
         self.discrete = isinstance(action_space, spaces.MultiDiscrete)

@@ -17,7 +17,7 @@ then ``predict``); training needs :class:`sb3_rpmat.RPMAT`, which stores the sam
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 import torch as th
@@ -36,6 +36,14 @@ from sb3_rpmat.nn.role_encoder import RoleEncoder, RoleOutput
 ORDER_MODES = ("learned", "fixed", "random")
 ROLE_MODES = ("learned", "agent_id", "random", "none")
 OBS_KEYS = ("obs", "state", "alive", "action_mask")
+TensorDict = dict[str, th.Tensor]
+
+
+def space_shape(space: spaces.Space) -> tuple[int, ...]:
+    """The shape of a space that must have one (Box, MultiDiscrete, ...)."""
+    if space.shape is None:
+        raise ValueError(f"{space} has no shape")
+    return tuple(space.shape)
 
 
 class ActOutput(NamedTuple):
@@ -70,7 +78,7 @@ def check_joint_spaces(observation_space: spaces.Space, action_space: spaces.Spa
             f"RPMAT needs the joint env's Dict observation with keys {OBS_KEYS} (build the env with "
             f"envs.make_env or envs.joint.JointEnv); got {observation_space}"
         )
-    n_agents = observation_space["obs"].shape[0]
+    n_agents = space_shape(observation_space["obs"])[0]
     if isinstance(action_space, spaces.MultiDiscrete):
         nvec = np.asarray(action_space.nvec)
         if nvec.ndim != 1 or len(nvec) != n_agents or len(set(nvec.tolist())) != 1:
@@ -136,7 +144,7 @@ class RPMATPolicy(ActorCriticPolicy):
             raise ValueError(f"history_len must be >= 1, got {history_len}")
         if decode not in ("cache", "recompute"):
             raise ValueError(f"decode must be 'cache' or 'recompute', got {decode!r}")
-        self.obs_dim = int(observation_space["obs"].shape[1])
+        self.obs_dim = space_shape(observation_space["obs"])[1]
         self.n_embd, self.n_head, self.n_block = n_embd, n_head, n_block
         self.order_mode, self.role_mode = order, roles
         self.n_roles, self.role_hidden, self.history_len = n_roles, role_hidden, history_len
@@ -178,7 +186,9 @@ class RPMATPolicy(ActorCriticPolicy):
         self.decoder = OrderedDecoder(
             self.act_dim, self.discrete, self.n_embd, self.n_head, self.n_block, self.log_std_init
         )
-        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+        self.optimizer = self.optimizer_class(  # type: ignore[call-arg]
+            self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
+        )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -218,7 +228,7 @@ class RPMATPolicy(ActorCriticPolicy):
     # the model ---------------------------------------------------------------------------------
     def _role_vectors(
         self,
-        obs: PyTorchObs,
+        obs: TensorDict,
         history: th.Tensor | None,
         length: th.Tensor | None,
         role_noise: th.Tensor | None,
@@ -258,7 +268,14 @@ class RPMATPolicy(ActorCriticPolicy):
     def _fixed_order(self, batch: int, device: th.device) -> th.Tensor:
         return th.arange(self.n_agents, device=device).expand(batch, -1)
 
-    def _encode(self, obs: PyTorchObs, history, length, role_noise, sample: bool):
+    def _encode(
+        self,
+        obs: TensorDict,
+        history: th.Tensor | None,
+        length: th.Tensor | None,
+        role_noise: th.Tensor | None,
+        sample: bool,
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor | None, RoleOutput | None, th.Tensor | None, th.Tensor | None]:
         o_hat, values = self.encoder(obs["obs"])  # (batch, n, n_embd), (batch, n)
         g, role, role_noise = self._role_vectors(obs, history, length, role_noise, sample)
         scores = self.scorer(g, o_hat) if self.scorer is not None else None
@@ -267,7 +284,7 @@ class RPMATPolicy(ActorCriticPolicy):
     @th.no_grad()
     def act(
         self,
-        obs: PyTorchObs,
+        obs: TensorDict,
         history: th.Tensor | None = None,
         length: th.Tensor | None = None,
         deterministic: bool = False,
@@ -296,7 +313,7 @@ class RPMATPolicy(ActorCriticPolicy):
 
     def evaluate(
         self,
-        obs: PyTorchObs,
+        obs: TensorDict,
         actions: th.Tensor,
         order: th.Tensor,
         history: th.Tensor | None,
@@ -319,17 +336,18 @@ class RPMATPolicy(ActorCriticPolicy):
         return EvalOutput(values, log_prob, entropy, order_log_prob, order_entropy, role, scores)
 
     @th.no_grad()
-    def agent_values(self, obs: PyTorchObs) -> th.Tensor:
+    def agent_values(self, obs: TensorDict) -> th.Tensor:
         """Denormalised per-agent values ``(batch, n)``; they depend on the current observation only."""
         return self.value_norm.denormalize(self.encoder(obs["obs"])[1])
 
     # SB3 interface -----------------------------------------------------------------------------
-    def _team(self, per_agent: th.Tensor, obs: PyTorchObs) -> th.Tensor:
+    def _team(self, per_agent: th.Tensor, obs: TensorDict) -> th.Tensor:
         alive = obs["alive"]
         return (per_agent * alive).sum(-1) / alive.sum(-1).clamp_min(1.0)
 
     def forward(self, obs: PyTorchObs, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """SB3's rollout call, without history: actions, team value ``(batch, 1)``, joint log-prob."""
+        obs = cast(TensorDict, obs)
         out = self.act(obs, deterministic=deterministic)
         log_prob = (out.agent_log_probs * obs["alive"]).sum(-1) + out.order_log_prob
         return self._flat(out.actions), self._team(out.agent_values, obs).unsqueeze(-1), log_prob
@@ -338,9 +356,10 @@ class RPMATPolicy(ActorCriticPolicy):
         return actions if self.discrete else actions.reshape(actions.shape[0], -1)
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
-        return self._flat(self.act(observation, deterministic=deterministic).actions)
+        return self._flat(self.act(cast(TensorDict, observation), deterministic=deterministic).actions)
 
     def predict_values(self, obs: PyTorchObs) -> th.Tensor:
+        obs = cast(TensorDict, obs)
         return self._team(self.agent_values(obs), obs).unsqueeze(-1)
 
     def evaluate_actions(self, obs: PyTorchObs, actions: th.Tensor):  # type: ignore[override]
@@ -363,7 +382,8 @@ class RPMATPolicy(ActorCriticPolicy):
         ``(history, length)`` when the policy uses a history, else ``None``.
         """
         self.set_training_mode(False)
-        obs, vectorized = self.obs_to_tensor(observation)
+        obs_any, vectorized = self.obs_to_tensor(observation)
+        obs = cast(TensorDict, obs_any)
         history = length = None
         if self.uses_history:
             prev_hist, prev_len = (None, None) if state is None else (
@@ -372,12 +392,14 @@ class RPMATPolicy(ActorCriticPolicy):
             starts = None if episode_start is None else th.as_tensor(np.asarray(episode_start), device=self.device)
             history, length = self.advance_history(prev_hist, prev_len, obs["obs"], starts)
         actions = self.act(obs, history, length, deterministic=deterministic).actions.cpu().numpy()
-        actions = actions.reshape((-1, *self.action_space.shape))
+        actions = actions.reshape((-1, *space_shape(self.action_space)))
         if isinstance(self.action_space, spaces.Box):
             actions = np.clip(actions, self.action_space.low, self.action_space.high)
         if not vectorized:
             actions = actions.squeeze(axis=0)
-        new_state = None if history is None else (history.cpu().numpy(), length.cpu().numpy())
+        new_state = None
+        if history is not None and length is not None:
+            new_state = (history.cpu().numpy(), length.cpu().numpy())
         return actions, new_state
 
 

@@ -59,7 +59,7 @@ class AlgoSpec:
         return self._load(self.policy)
 
 
-_TRANSFORMER = dict(algo="sb3_rpmat.rpmat:RPMAT", policy="sb3_rpmat.policies:RPMATPolicy")
+_TRANSFORMER: dict[str, Any] = dict(algo="sb3_rpmat.rpmat:RPMAT", policy="sb3_rpmat.policies:RPMATPolicy")
 
 ALGOS: dict[str, AlgoSpec] = {
     "rpmat": AlgoSpec(**_TRANSFORMER, policy_kwargs=dict(order="learned", roles="learned"), learns_order=True,

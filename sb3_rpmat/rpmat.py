@@ -18,7 +18,7 @@ order has no rank loss, a policy without a role encoder has no role losses.
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import Any, ClassVar, cast
 
 import numpy as np
 import torch as th
@@ -32,7 +32,7 @@ from stable_baselines3.common.utils import explained_variance, obs_as_tensor
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_rpmat.buffers import RPMATRolloutBuffer, RPMATRolloutSamples
-from sb3_rpmat.policies import RPMATPolicy
+from sb3_rpmat.policies import RPMATPolicy, TensorDict, space_shape
 
 
 class RPMAT(PPO):
@@ -130,14 +130,14 @@ class RPMAT(PPO):
         if restart or self._history is None:
             self._history = self._history_length = None
             if self.policy.uses_history:
-                obs = obs_as_tensor(self._last_obs, self.device)["obs"]  # type: ignore[arg-type]
+                obs = cast(TensorDict, obs_as_tensor(self._last_obs, self.device))["obs"]  # type: ignore[arg-type]
                 starts = th.ones(obs.shape[0], dtype=th.bool, device=self.device)
                 self._history, self._history_length = self.policy.advance_history(None, None, obs, starts)
         return result
 
     # rollout -----------------------------------------------------------------------------------
     def _env_actions(self, actions: np.ndarray) -> np.ndarray:
-        actions = actions.reshape((-1, *self.action_space.shape))
+        actions = actions.reshape((-1, *space_shape(self.action_space)))
         if isinstance(self.action_space, spaces.Box):
             actions = np.clip(actions, self.action_space.low, self.action_space.high)
         return actions
@@ -155,6 +155,7 @@ class RPMAT(PPO):
         buffer, time-limit bootstrapping), with per-agent values and the role-history window.
         """
         assert self._last_obs is not None, "No previous observation was provided"
+        assert self._last_episode_starts is not None
         self.policy.set_training_mode(False)
         rollout_buffer.reset()
         if self._history is not None:
@@ -162,7 +163,7 @@ class RPMAT(PPO):
         callback.on_rollout_start()
         n_agents = self.policy.n_agents
         for _ in range(n_rollout_steps):
-            obs_tensor = obs_as_tensor(self._last_obs, self.device)  # type: ignore[arg-type]
+            obs_tensor = cast(TensorDict, obs_as_tensor(self._last_obs, self.device))  # type: ignore[arg-type]
             out = self.policy.act(obs_tensor, self._history, self._history_length)
             actions = out.actions.cpu().numpy()
             new_obs, rewards, dones, infos = env.step(self._env_actions(actions))
@@ -177,7 +178,7 @@ class RPMAT(PPO):
                 terminal_obs = infos[idx].get("terminal_observation")
                 if done and terminal_obs is not None and infos[idx].get("TimeLimit.truncated", False):
                     # time limit: bootstrap each agent with its own value of the last observation
-                    term = obs_as_tensor({k: v[None] for k, v in terminal_obs.items()}, self.device)
+                    term = cast(TensorDict, obs_as_tensor({k: v[None] for k, v in terminal_obs.items()}, self.device))
                     agent_rewards[idx] += self.gamma * self.policy.agent_values(term)[0].cpu().numpy()
 
             rollout_buffer.add(
@@ -188,13 +189,13 @@ class RPMAT(PPO):
             self._last_obs = new_obs  # type: ignore[assignment]
             self._last_episode_starts = dones
             if self._history is not None:
-                new_agent_obs = obs_as_tensor(new_obs, self.device)["obs"]  # type: ignore[arg-type]
+                new_agent_obs = cast(TensorDict, obs_as_tensor(new_obs, self.device))["obs"]  # type: ignore[arg-type]
                 starts = th.as_tensor(dones, device=self.device)
                 self._history, self._history_length = self.policy.advance_history(
                     self._history, self._history_length, new_agent_obs, starts
                 )
 
-        last_values = self.policy.agent_values(obs_as_tensor(new_obs, self.device))  # type: ignore[arg-type]
+        last_values = self.policy.agent_values(cast(TensorDict, obs_as_tensor(new_obs, self.device)))  # type: ignore[arg-type]
         rollout_buffer.compute_returns_and_advantage(last_values=last_values, dones=dones)
         callback.update_locals(locals())
         callback.on_rollout_end()
@@ -268,8 +269,9 @@ class RPMAT(PPO):
         policy = self.policy
         policy.set_training_mode(True)
         self._update_learning_rate(policy.optimizer)
-        clip = float(self.clip_range(self._current_progress_remaining))
-        clip_vf = None if self.clip_range_vf is None else float(self.clip_range_vf(self._current_progress_remaining))
+        clip = float(self.clip_range(self._current_progress_remaining))  # type: ignore[operator]
+        progress = self._current_progress_remaining
+        clip_vf = None if self.clip_range_vf is None else float(self.clip_range_vf(progress))  # type: ignore[operator]
         clip_rank = clip if self.clip_range_rank is None else float(self.clip_range_rank)
         buffer = self.rollout_buffer
         if self.normalize_advantage:

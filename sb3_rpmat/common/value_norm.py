@@ -16,6 +16,10 @@ class ValueNormalizer(nn.Module):
     :param epsilon: variance floor
     """
 
+    mean: th.Tensor
+    var: th.Tensor
+    count: th.Tensor
+
     def __init__(self, epsilon: float = 1e-5) -> None:
         super().__init__()
         self.epsilon = epsilon
