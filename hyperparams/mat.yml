@@ -1,0 +1,2 @@
+# mat: MAT with agents acting in index order; transformer.yml holds its settings.
+inherit: transformer

@@ -1,0 +1,2 @@
+# rpmat_fix: an RPMAT ablation (see sb3_rpmat/presets.py); the same settings as rpmat.
+inherit: rpmat

@@ -1,0 +1,91 @@
+# Shared settings of the transformer presets (rpmat, pmat, rpmat_fix, rpmat_random, mat,
+# mat_random): those files say `inherit: transformer` and add their own keys. Not an algorithm.
+#
+# Sections: `default`, then one per env name (merged over `default`, policy_kwargs merged key
+# by key). Keys: the algorithm's constructor arguments (RPMAT = PPO + rank_coef, distinct_coef,
+# consist_coef, order_ent_coef, clip_range_rank, normalize_values, huber_delta), policy_kwargs
+# (RPMATPolicy's), and the experiment keys n_timesteps, n_envs, normalize, normalize_kwargs,
+# env_kwargs, eval_freq, eval_episodes, save_freq (frequencies in env steps).
+# Schedules: "lin_5e-5" decays linearly to 0.
+
+# MAT's MA-MuJoCo settings (lr 5e-5, 10 epochs, clip 0.05, entropy 0.001, grad norm 0.5,
+# gamma 0.99, lambda 0.95, 1 block, 64 wide, 1 head, ValueNorm + Huber 10), adapted to 2 cores:
+# 8 envs x 500 steps = 4000 samples per update and minibatches of 100 (40 per epoch), as MAT's
+# 40 envs x 100 steps in 40 minibatches. Budget 1M env steps (the paper: 10M; pass -n 1e7).
+default: &mujoco
+  n_timesteps: 1.0e6
+  n_envs: 8
+  normalize: true
+  normalize_kwargs: {norm_reward: false}   # value targets are normalised by RPMAT (normalize_values)
+  eval_freq: 50000
+  eval_episodes: 5
+  save_freq: 200000
+  learning_rate: 5.0e-5
+  n_steps: 500
+  batch_size: 100
+  n_epochs: 10
+  clip_range: 0.05
+  ent_coef: 0.001
+  vf_coef: 1.0
+  max_grad_norm: 0.5
+  gamma: 0.99
+  gae_lambda: 0.95
+  normalize_values: true
+  huber_delta: 10.0
+  policy_kwargs: {n_embd: 64, n_head: 1, n_block: 1}
+
+ant8x1: *mujoco
+ant4x2: *mujoco
+ant2x4: *mujoco
+halfcheetah6x1: *mujoco
+halfcheetah2x3: *mujoco
+
+# MPE simple_spread (3 agents, 25-step episodes, 5 discrete actions): MAT's discrete settings
+# (lr 5e-4, entropy 0.01) with PPO's usual clip 0.2; 8 envs x 200 steps per update.
+spread:
+  n_timesteps: 1.0e6
+  eval_freq: 20000
+  eval_episodes: 32
+  learning_rate: 5.0e-4
+  n_steps: 200
+  batch_size: 400
+  clip_range: 0.2
+  ent_coef: 0.01
+
+# The order game is a one-shot game per step: discount 0, so every step is its own bandit
+# problem (REFERENCES.md: summed returns stalled at the order-blind value). 32 envs x 64 steps
+# = 2048 games per update, as the prototype's 256 x 8. Plackett-Luce logits = 5 x scores
+# (with the paper's scale 1 the order stayed uniform for 1M steps).
+order_game:
+  n_timesteps: 5.0e5
+  n_envs: 32
+  normalize: false
+  eval_freq: 20000
+  eval_episodes: 32
+  save_freq: 100000
+  learning_rate: 5.0e-4
+  n_steps: 64
+  batch_size: 512
+  clip_range: 0.2
+  ent_coef: 0.01
+  gamma: 0.0
+  gae_lambda: 0.0
+  policy_kwargs: {score_scale: 5.0}
+
+# Google Research Football academy and SMAX: MAT's SMAC/GRF settings (lr 5e-4, clip 0.05,
+# entropy 0.01, one minibatch per epoch), 8 envs x 200 steps; not tuned here.
+grf_3v1: &discrete_long
+  n_timesteps: 5.0e6
+  normalize: false
+  eval_freq: 50000
+  eval_episodes: 32
+  learning_rate: 5.0e-4
+  n_steps: 200
+  batch_size: 1600
+  clip_range: 0.05
+  ent_coef: 0.01
+grf_counterattack_easy: *discrete_long
+grf_pass_shoot: *discrete_long
+smax_3s5z_vs_3s6z: *discrete_long
+smax_3m: *discrete_long
+smax_2s3z: *discrete_long
