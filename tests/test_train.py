@@ -1,0 +1,241 @@
+"""train.py and the experiment helpers: run folders, hyperparameters, checkpoints, interrupt and resume."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import VecNormalize
+
+import envs
+from sb3_rpmat import experiment
+from sb3_rpmat.experiment import ExperimentError
+from sb3_rpmat.presets import ALGOS, make_model
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+import train  # noqa: E402
+
+#: a few hundred steps of the 2-agent order game, 2 envs, one epoch per update
+TINY = ["--env", "order_game", "--env-kwargs", "n_agents:2", "episode_length:4", "--hyperparams", "n_envs:2",
+        "n_steps:32", "batch_size:32", "n_epochs:1", "--eval-freq", "128", "--eval-episodes", "2",
+        "--no-progress", "--verbose", "0", "--seed", "0"]
+
+
+def rollout_actions(model_a, model_b, venv, steps: int = 3) -> None:
+    """Deterministic predict of both models agree along a trajectory (state threaded through)."""
+    obs, starts = venv.reset(), np.ones(venv.num_envs, dtype=bool)
+    state_a = state_b = None
+    for _ in range(steps):
+        act_a, state_a = model_a.predict(obs, state=state_a, episode_start=starts, deterministic=True)
+        act_b, state_b = model_b.predict(obs, state=state_b, episode_start=starts, deterministic=True)
+        np.testing.assert_array_equal(act_a, act_b)
+        obs, _, starts, _ = venv.step(act_a)
+
+
+@pytest.mark.parametrize("algo", list(ALGOS))
+def test_train_run_folder_and_ppo_load(algo, tmp_path):
+    result = train.main(["--algo", algo, "-n", "256", "--save-freq", "128", "-f", str(tmp_path), *TINY])
+    run_dir = result["run_dir"]
+    assert run_dir == tmp_path / algo / "order_game_1"
+    for name in ("order_game.zip", "best_model.zip", "evaluations.npz", "0.monitor.csv", "1.monitor.csv",
+                 "config.yml", "command.txt", "rl_model_128_steps.zip", "rl_model_256_steps.zip"):
+        assert (run_dir / name).is_file(), name
+    config = yaml.safe_load((run_dir / "config.yml").read_text())
+    assert (config["algo"], config["env"], config["seed"]) == (algo, "order_game", 0)
+    assert config["env_kwargs"] == {"n_agents": 2, "episode_length": 4}
+    assert config["hyperparams"]["n_steps"] == 32 and config["hyperparams"]["n_envs"] == 2
+    with np.load(run_dir / "evaluations.npz") as data:
+        assert data["timesteps"].tolist() == [128, 256]
+        assert data["results"].shape == (2, 2)
+    monitor = (run_dir / "0.monitor.csv").read_text().splitlines()
+    assert len(monitor) == 2 + 256 // 2 // 4  # comment + header + one line per 4-step episode
+    assert result["model"].num_timesteps == 256
+
+    loaded = experiment.load_run(run_dir)  # PPO.load, whatever the algorithm
+    assert type(loaded.model) is PPO and loaded.algo == algo
+    assert loaded.checkpoint == run_dir / "order_game.zip"
+    trained = result["model"].policy.state_dict()
+    for key, value in loaded.model.policy.state_dict().items():
+        np.testing.assert_array_equal(value.numpy(), trained[key].numpy(), err_msg=key)
+    rollout_actions(result["model"], loaded.model, loaded.make_env(n_envs=3, seed=1))
+
+
+def test_ant_run_normalisation_keeps_agent_ids(tmp_path):
+    result = train.main(["--env", "ant8x1", "-n", "64", "--hyperparams", "n_envs:2", "n_steps:16", "batch_size:16",
+                         "n_epochs:1", "--eval-freq", "0", "--save-freq", "0", "--no-progress", "--verbose", "0",
+                         "--seed", "1", "-f", str(tmp_path)])
+    run_dir = result["run_dir"]
+    assert run_dir == tmp_path / "rpmat" / "ant8x1_1"
+    assert (run_dir / "ant8x1.zip").is_file() and (run_dir / "vecnormalize.pkl").is_file()
+    loaded = experiment.load_run(run_dir)
+    assert loaded.stats_path == run_dir / "vecnormalize.pkl"
+    venv = loaded.make_env(n_envs=2, seed=3)
+    assert isinstance(venv, VecNormalize) and not venv.training and not venv.norm_reward
+    trained_rms = result["model"].get_vec_normalize_env().obs_rms["obs"]
+    np.testing.assert_allclose(venv.obs_rms["obs"].mean, trained_rms.mean)
+    obs = venv.reset()
+    np.testing.assert_array_equal(obs["obs"][:, :, -8:], np.broadcast_to(np.eye(8), (2, 8, 8)))  # ids intact
+    assert np.abs(obs["obs"][:, :, :-8]).max() > 0  # the rest is normalised, not zeroed
+    rollout_actions(result["model"], loaded.model, venv, steps=2)
+
+
+class SendSignalAt(BaseCallback):
+    """Send ``signum`` to this process once ``num_timesteps`` reaches ``at``."""
+
+    def __init__(self, at: int, signum: int) -> None:
+        super().__init__()
+        self.at, self.signum = at, signum
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps == self.at:
+            os.kill(os.getpid(), self.signum)
+        return True
+
+
+def test_sigterm_stops_learning_cleanly():
+    venv = experiment.make_env("order_game", {"n_agents": 2, "episode_length": 4}, n_envs=2, seed=0)
+    model = make_model("mat", venv, n_steps=8, batch_size=16, n_epochs=1)
+    interrupt = experiment.InterruptCallback()
+    before = signal.getsignal(signal.SIGTERM)
+    model.learn(10_000, callback=[interrupt, SendSignalAt(40, signal.SIGTERM)])
+    assert interrupt.requested == signal.SIGTERM
+    assert 40 <= model.num_timesteps <= 42  # stopped at the next env step
+    assert signal.getsignal(signal.SIGTERM) is before  # handlers restored
+
+
+def _wait_for(path: Path, proc: subprocess.Popen, timeout: float = 120) -> None:
+    deadline = time.time() + timeout
+    while not path.exists():
+        if proc.poll() is not None or time.time() > deadline:
+            proc.kill()
+            out = proc.communicate()[0]
+            pytest.fail(f"train.py ended or stalled before writing {path.name}:\n{out[-2000:]}")
+        time.sleep(0.2)
+
+
+def test_ctrl_c_saves_checkpoint_and_resume_continues(tmp_path):
+    cmd = [sys.executable, str(ROOT / "train.py"), "--algo", "rpmat", "-n", "1000000", "--save-freq", "0",
+           "-f", str(tmp_path), *TINY]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    run_dir = tmp_path / "rpmat" / "order_game_1"
+    _wait_for(run_dir / "evaluations.npz", proc)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    out = proc.communicate(timeout=120)[0]
+    assert proc.returncode == 0, out[-2000:]
+    assert "Traceback" not in out
+    resume_line = next(line for line in out.splitlines() if line.strip().startswith("python train.py -i"))
+    checkpoint = Path(resume_line.split("-i", 1)[1].strip())
+    assert checkpoint.is_file() and checkpoint.parent == run_dir
+    steps = int(experiment.CHECKPOINT_RE.match(checkpoint.name)["steps"])
+    assert 0 < steps < 1_000_000
+    with np.load(run_dir / "evaluations.npz") as data:
+        evals_before = data["timesteps"].tolist()
+    monitor_before = len((run_dir / "0.monitor.csv").read_text().splitlines())
+
+    target = steps + 300
+    result = train.main(["-i", str(checkpoint), "-n", str(target), "--no-progress", "--verbose", "0"])
+    model = result["model"]
+    assert result["run_dir"] == run_dir and not result["interrupted"]
+    assert model.num_timesteps >= target > steps  # the step count continued
+    assert model._total_timesteps == target  # schedules run over the whole run, not the resumed part
+    assert abs(model._current_progress_remaining - (1 - model.num_timesteps / model._total_timesteps)) < 1e-9
+    with np.load(run_dir / "evaluations.npz") as data:
+        evals_after = data["timesteps"].tolist()
+    assert evals_after[: len(evals_before)] == [t for t in evals_before if t <= steps]
+    assert len(evals_after) > len(evals_before) and np.all(np.diff(evals_after) > 0)
+    assert len((run_dir / "0.monitor.csv").read_text().splitlines()) > monitor_before  # appended, not replaced
+    assert len((run_dir / "command.txt").read_text().splitlines()) == 2
+    assert (run_dir / "order_game.zip").is_file()
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--hyperparams", "n_stepz:8"], "unknown hyperparameter 'n_stepz'"),
+        (["--hyperparams", "policy_kwargs:dict(n_embdd=8)"], "unknown policy_kwargs key 'n_embdd'"),
+        (["--hyperparams", "policy_kwargs:{order: fixed}"], "policy_kwargs 'order' is what makes the preset"),
+        (["--hyperparams", "seed:3"], "set by a train.py flag"),
+        (["--hyperparams", "gamma"], "expects key:value"),
+        (["--algo", "nope"], "unknown algorithm 'nope'"),
+        (["--env", "nope"], "unknown environment 'nope'"),
+        (["--env-kwargs", "n_agentz:2"], "n_agentz"),
+        (["--hyperparams", "batch_size:1"], "cannot build rpmat"),
+    ],
+)
+def test_bad_input_is_one_line_and_nonzero(extra, message, tmp_path, capsys):
+    argv = ["--env", "order_game", "-n", "64", "--no-progress", "--verbose", "0", "-f", str(tmp_path), *extra]
+    with pytest.raises(SystemExit) as exc:
+        train.main(argv)
+    assert exc.value.code != 0
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert not any(p.is_dir() for p in tmp_path.glob("*/*"))  # no run folder left behind
+
+
+def test_bad_input_subprocess_has_no_traceback(tmp_path):
+    proc = subprocess.run([sys.executable, str(ROOT / "train.py"), "--algo", "nope", "-f", str(tmp_path)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines()[-1].startswith("train.py: error: unknown algorithm 'nope'")
+    assert "Traceback" not in proc.stderr
+
+
+def test_resume_refuses_other_settings(tmp_path, capsys):
+    result = train.main(["--algo", "mat", "-n", "64", "--eval-freq", "0", "--save-freq", "0", "-f", str(tmp_path),
+                         *[a for a in TINY if a not in ("--eval-freq", "128")]])
+    for extra, message in ((["--env", "ant8x1"], "differs from the run"), (["--hyperparams", "gamma:0.5"], "drop"),
+                           (["-n", "32"], "larger total")):
+        with pytest.raises(SystemExit):
+            train.main(["-i", str(result["path"]), "--no-progress", "--verbose", "0", *extra])
+        assert message in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------- hyperparameters
+@pytest.mark.parametrize("algo", list(ALGOS))
+def test_every_hyperparameter_section_is_valid(algo):
+    sections = experiment._read_sections(experiment.HYPERPARAMS_DIR / f"{algo}.yml")
+    assert "default" in sections
+    unknown_envs = set(sections) - set(envs.list_envs()) - {"default"}
+    assert not unknown_envs, f"sections for unregistered envs: {unknown_envs}"
+    for env in envs.list_envs():
+        hp = experiment.load_hyperparams(algo, env)
+        experiment.validate_hyperparams(algo, hp)
+        assert hp["n_steps"] * hp["n_envs"] >= hp["batch_size"], env
+    assert experiment.load_hyperparams(algo, "order_game")["gamma"] == 0.0
+
+
+def test_parse_values_and_schedules():
+    pairs = experiment.parse_pairs(["learning_rate:1e-4", "gamma:0", "reveal:first", "net:[64, 64]",
+                                    "policy_kwargs:dict(net_arch=[32], activation_fn=nn.ReLU)", "x:{a: 1e-3}"])
+    assert pairs == {"learning_rate": 1e-4, "gamma": 0, "reveal": "first", "net": [64, 64],
+                     "policy_kwargs": {"net_arch": [32], "activation_fn": "nn.ReLU"}, "x": {"a": 1e-3}}
+    algo_kwargs, policy_kwargs = experiment.model_kwargs({"learning_rate": "lin_2e-4", "n_envs": 4,
+                                                          "policy_kwargs": pairs["policy_kwargs"]})
+    assert algo_kwargs["learning_rate"](1.0) == pytest.approx(2e-4) and algo_kwargs["learning_rate"](0.5) == 1e-4
+    import torch.nn as nn
+
+    assert policy_kwargs["activation_fn"] is nn.ReLU and "n_envs" not in algo_kwargs
+    with pytest.raises(ExperimentError, match="dict"):
+        experiment.parse_value("dict(1, 2)")
+
+
+def test_run_folders_count_up(tmp_path):
+    first = experiment.new_run_dir(tmp_path, "rpmat", "ant8x1")
+    (tmp_path / "rpmat" / "ant8x1_7").mkdir()
+    (tmp_path / "rpmat" / "ant8x1x_9").mkdir()
+    assert first.name == "ant8x1_1"
+    assert experiment.new_run_dir(tmp_path, "rpmat", "ant8x1").name == "ant8x1_8"
+    assert experiment.vecnormalize_path(first / "rl_model_40_steps.zip").name == "rl_model_vecnormalize_40_steps.pkl"
+    assert experiment.vecnormalize_path(first / "best_model.zip").name == "best_model_vecnormalize.pkl"
+    assert experiment.vecnormalize_path(first / "ant8x1.zip").name == "vecnormalize.pkl"

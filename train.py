@@ -1,0 +1,172 @@
+"""Train one of the presets (RPMAT, its ablations, MAT, PMAT, MAPPO, IPPO) on a registered env.
+
+    python train.py --env ant8x1                                  # RPMAT, defaults from hyperparams/rpmat.yml
+    python train.py --algo mappo --env order_game --env-kwargs n_agents:2 --seed 1
+    python train.py --algo mat --env ant8x1 -n 2e5 --hyperparams learning_rate:lin_5e-4 "policy_kwargs:dict(n_embd=32)"
+    python train.py -i logs/rpmat/ant8x1_1/rl_model_400000_steps.zip   # resume (Ctrl-C prints this)
+
+Everything lands in a run folder logs/<algo>/<env>_<k>/ (see sb3_rpmat/experiment.py).
+Resuming loads a zip, which runs pickled code: only load checkpoints you trust.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch as th
+
+from sb3_rpmat import experiment
+from sb3_rpmat.experiment import ExperimentError
+from sb3_rpmat.presets import ALGOS, make_model
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    arg = parser.add_argument
+    arg("--algo", default=None, help=f"algorithm preset, one of: {', '.join(ALGOS)} (default: rpmat)")
+    arg("--env", default=None, help="registered env name, see envs.list_envs() (default: ant8x1)")
+    arg("-n", "--n-timesteps", type=lambda s: int(float(s)), default=None,
+        help="total env steps (default: the hyperparameter file's; on resume, the total to reach)")
+    arg("--seed", type=int, default=None, help="random seed (default: drawn at random and saved in config.yml)")
+    arg("-f", "--log-folder", default="logs", help="root of the run folders <log-folder>/<algo>/<env>_<k>/")
+    arg("--n-envs", type=int, default=None, help="number of parallel training envs (default: the file's)")
+    arg("--vec-env", choices=sorted(experiment.VEC_ENVS), default="dummy", help="vectorised env class")
+    arg("--eval-freq", type=int, default=None, help="evaluate every N env steps; <= 0 disables (default: the file's)")
+    arg("--eval-episodes", type=int, default=None, help="episodes per evaluation (default: the file's)")
+    arg("--save-freq", type=int, default=None, help="checkpoint every N env steps; <= 0 disables (default: the file's)")
+    arg("-tb", "--tensorboard-log", default=None,
+        help="TensorBoard root folder (default: the run folder, when tensorboard is installed)")
+    arg("--hyperparams", nargs="+", default=(), metavar="KEY:VALUE",
+        help="override hyperparameters; values are YAML, e.g. gamma:0.9 'policy_kwargs:dict(n_embd=32)'")
+    arg("--env-kwargs", nargs="+", default=(), metavar="KEY:VALUE", help="keyword arguments for envs.make_env")
+    arg("-conf", "--conf-file", default=None, help="hyperparameter YAML to use instead of hyperparams/<algo>.yml")
+    arg("--device", default="auto", help="torch device: auto, cpu, cuda")
+    arg("-i", "--trained-agent", default=None,
+        help="resume from this checkpoint zip inside a run folder (loading runs pickled code)")
+    arg("--progress", action=argparse.BooleanOptionalAction, default=True, help="show a progress bar")
+    arg("--threads", type=int, default=1, help="torch CPU threads (0: torch's default; the networks are tiny)")
+    arg("--verbose", type=int, default=1, help="0: quiet, 1: SB3's training log table")
+    return parser.parse_args(argv)
+
+
+def run(args: argparse.Namespace, argv: list[str]) -> dict:
+    """Train; return {"model", "run_dir", "path", "interrupted"}."""
+    if args.threads > 0:
+        th.set_num_threads(args.threads)
+    resume = args.trained_agent is not None
+
+    # 1. what to train: a new run from hyperparams/<algo>.yml, or the config of the run being resumed
+    if resume:
+        checkpoint = Path(args.trained_agent)
+        run_dir = checkpoint.parent
+        config = experiment.read_config(run_dir)
+        for flag, given, saved in (("--algo", args.algo, config["algo"]), ("--env", args.env, config["env"])):
+            if given is not None and given != saved:
+                raise ExperimentError(f"{flag} {given} differs from the run being resumed ({saved}); drop it")
+        if args.hyperparams or args.env_kwargs or args.conf_file:
+            raise ExperimentError("-i resumes with the run's config.yml: drop --hyperparams, --env-kwargs and -conf")
+        algo, env_name, seed = config["algo"], config["env"], int(config["seed"])
+        hp, env_kwargs = config["hyperparams"], dict(config.get("env_kwargs") or {})
+        if args.n_timesteps is not None:
+            hp["n_timesteps"] = args.n_timesteps
+    else:
+        algo, env_name = args.algo or "rpmat", args.env or "ant8x1"
+        hp = experiment.load_hyperparams(algo, env_name, args.conf_file)
+        hp = experiment.merge(hp, experiment.parse_pairs(args.hyperparams))
+        for key in ("n_timesteps", "n_envs", "eval_freq", "eval_episodes", "save_freq"):
+            if getattr(args, key) is not None:
+                hp[key] = getattr(args, key)
+        cli_env_kwargs = experiment.parse_pairs(args.env_kwargs, "--env-kwargs")
+        env_kwargs = experiment.merge(hp.pop("env_kwargs", {}) or {}, cli_env_kwargs)
+        experiment.validate_hyperparams(algo, hp)
+        experiment.check_env_name(env_name, env_kwargs)
+        seed = args.seed if args.seed is not None else int(np.random.randint(2**31 - 1))
+        run_dir = experiment.new_run_dir(args.log_folder, algo, env_name)
+        experiment.save_config(run_dir, dict(algo=algo, env=env_name, env_kwargs=env_kwargs, seed=seed, hyperparams=hp))
+    n_timesteps, n_envs = int(hp["n_timesteps"]), int(hp.get("n_envs", 1))
+    algo_kwargs, policy_kwargs = experiment.model_kwargs(hp)
+
+    # 2. the model (a resumed one keeps its num_timesteps, schedules and optimizer state)
+    model = None
+    if resume:
+        model = experiment.load_for_training(algo, checkpoint, args.device)
+        if model.num_timesteps >= n_timesteps:
+            raise ExperimentError(f"{checkpoint} already has {model.num_timesteps} steps; pass -n with a larger total")
+    done_steps = model.num_timesteps if model is not None else 0
+
+    # 3. envs: monitored training envs (+ normalisation), an evaluation env sharing the statistics
+    stats = experiment.vecnormalize_path(checkpoint) if resume and hp.get("normalize") else None
+    env = experiment.make_env(env_name, env_kwargs, n_envs, seed + done_steps, args.vec_env, monitor_dir=run_dir,
+                              append_monitor=resume, normalize=bool(hp.get("normalize")),
+                              normalize_kwargs=hp.get("normalize_kwargs"), stats_path=stats)
+    eval_freq, save_freq = int(hp.get("eval_freq", 0)), int(hp.get("save_freq", 0))
+    eval_env = None
+    if eval_freq > 0:
+        eval_env = experiment.make_env(env_name, env_kwargs, 1, seed + 10_000 + done_steps,
+                                       normalize=bool(hp.get("normalize")), normalize_kwargs=hp.get("normalize_kwargs"),
+                                       training=False)
+    tensorboard_log = experiment.tensorboard_dir(args.tensorboard_log, run_dir)
+    if model is None:
+        try:
+            model = make_model(algo, env, policy_kwargs, seed=seed, device=args.device, verbose=args.verbose,
+                               tensorboard_log=tensorboard_log, **algo_kwargs)
+        except (ValueError, TypeError, AssertionError) as exc:  # e.g. batch_size larger than the rollout
+            experiment.remove_run_dir(run_dir)
+            raise ExperimentError(f"cannot build {algo} with these hyperparameters: {exc}".splitlines()[0]) from None
+    else:
+        experiment.check_spaces(model, env, f"env {env_name!r}")
+        model.set_env(env)
+        model.tensorboard_log, model.verbose = tensorboard_log, args.verbose
+
+    # 4. learn, with checkpoints, evaluations and Ctrl-C / SIGTERM handling
+    callback, interrupt, evaluation = experiment.make_callbacks(
+        run_dir, n_envs, eval_env, eval_freq, int(hp.get("eval_episodes", 5)), save_freq,
+        resume_at=done_steps if resume else None, verbose=args.verbose,
+    )
+    experiment.append_command(run_dir, argv)
+    what = f"{algo} on {env_name}" + (f" {env_kwargs}" if env_kwargs else "")
+    print(f"{'resuming' if resume else 'training'} {what}, seed {seed}: {done_steps} -> {n_timesteps} steps, "
+          f"run folder {run_dir}", flush=True)
+    model.learn(n_timesteps - done_steps, callback=callback, progress_bar=args.progress,
+                reset_num_timesteps=not resume, tb_log_name="tb")
+
+    # 5. save and say where things went
+    if interrupt.requested is not None:
+        path = experiment.save_checkpoint(model, run_dir)
+        print(f"\ninterrupted at {model.num_timesteps} steps; checkpoint saved to {path}")
+        print(f"resume with:\n    python train.py -i {path}")
+        result = dict(model=model, run_dir=run_dir, path=path, interrupted=True)
+    else:
+        path = experiment.save_model(model, run_dir / f"{env_name}.zip")
+        result = dict(model=model, run_dir=run_dir, path=path, interrupted=False)
+    print(f"\nrun folder   {run_dir}")
+    print(f"model        {path}" + ("  (+ normalisation statistics)" if model.get_vec_normalize_env() else ""))
+    if evaluation is not None and evaluation.evaluations_results:
+        last = evaluation.evaluations_results[-1]
+        print(f"evaluations  {run_dir / 'evaluations.npz'}: {len(evaluation.evaluations_results)}, last at "
+              f"{evaluation.evaluations_timesteps[-1]} steps: return {np.mean(last):.2f} +/- {np.std(last):.2f}; "
+              f"best {evaluation.best_mean_reward:.2f} (best_model.zip)")
+    if tensorboard_log:
+        print(f"tensorboard  tensorboard --logdir {tensorboard_log}")
+    print(f"evaluate     python evaluate.py {run_dir}")
+    env.close()
+    if eval_env is not None:
+        eval_env.close()
+    return result
+
+
+def main(argv: list[str] | None = None) -> dict:
+    argv = sys.argv[1:] if argv is None else argv
+    args = parse_args(argv)
+    try:
+        return run(args, ["train.py", *argv])
+    except ExperimentError as exc:
+        print(f"train.py: error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+if __name__ == "__main__":
+    main()
