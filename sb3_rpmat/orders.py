@@ -1,0 +1,157 @@
+"""Which agent acts at which position: order statistics of a trained transformer policy.
+
+``evaluate.py --orders`` runs evaluation episodes through :meth:`RPMATPolicy.act` (which also
+returns the order and the role vectors) and counts, for every decoding position ``k``, how
+often each agent, and each role, acted there. On the order game it also reports the
+*leader-first rate*: the fraction of steps whose first actor is the leader (chance: ``1/n``),
+which is what a learned order has to discover there.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.utils import obs_as_tensor
+from stable_baselines3.common.vec_env import VecEnv
+
+
+@dataclass
+class OrderStats:
+    """Counts over ``n_steps`` joint steps.
+
+    :param agent_position: ``(n_agents, n_agents)``: ``[i, k]`` = steps where agent ``i`` acted at position ``k``
+    :param role_position: ``(n_roles, n_agents)``: ``[r, k]`` = agent-steps where the agent at position ``k``
+        had role ``r`` (argmax of its role vector); ``None`` for presets without roles
+    :param leader_first: steps whose first actor was the leader (order game), else ``None``
+    :param leader_steps: steps where the leader was known
+    """
+
+    agent_position: np.ndarray
+    role_position: np.ndarray | None
+    leader_first: int | None
+    leader_steps: int
+    n_steps: int
+    n_episodes: int
+
+    @property
+    def n_agents(self) -> int:
+        return self.agent_position.shape[0]
+
+    @property
+    def leader_first_rate(self) -> float | None:
+        return None if not self.leader_steps or self.leader_first is None else self.leader_first / self.leader_steps
+
+    def frequencies(self, counts: np.ndarray) -> np.ndarray:
+        """Column-normalised ``counts``: each position's distribution over agents (or roles)."""
+        return counts / np.maximum(counts.sum(axis=0, keepdims=True), 1)
+
+    def markdown(self) -> str:
+        """The tables (frequencies per position) and the leader-first rate as Markdown."""
+        positions = " | ".join(f"pos {k}" for k in range(self.n_agents))
+        lines = [f"Order statistics over {self.n_steps} steps ({self.n_episodes} episodes): "
+                 "share of steps in which each agent / role acted at each position.", ""]
+        for name, counts in (("agent", self.agent_position), ("role", self.role_position)):
+            if counts is None:
+                continue
+            freq = self.frequencies(counts)
+            lines += [f"| {name} | {positions} |", "|---" * (self.n_agents + 1) + "|"]
+            lines += [f"| {name} {i} | " + " | ".join(f"{v:.3f}" for v in row) + " |" for i, row in enumerate(freq)]
+            lines.append("")
+        if self.leader_first_rate is not None:
+            lines.append(f"leader-first rate: {self.leader_first_rate:.3f} over {self.leader_steps} steps "
+                         f"(chance {1 / self.n_agents:.3f})")
+        return "\n".join(lines)
+
+
+def _leaders(infos: list[dict]) -> list[int | None]:
+    return [None if info.get("leader") is None else int(info["leader"]) for info in infos]
+
+
+def collect_order_stats(
+    model: BaseAlgorithm, venv: VecEnv, n_episodes: int = 32, deterministic: bool = True
+) -> OrderStats:
+    """Run ``n_episodes`` episodes (at least) with the model's policy and count orders and roles.
+
+    The role encoder's observation window is carried through the loop exactly as
+    ``RPMATPolicy.predict`` does; ``venv`` may be normalised (the policy sees what it trained on).
+
+    :raises ValueError: the policy has no agent order (MAPPO / IPPO act simultaneously)
+    """
+    policy: Any = model.policy  # an RPMATPolicy (checked below)
+    if not hasattr(policy, "act") or not hasattr(policy, "advance_history"):
+        raise ValueError(f"{type(policy).__name__} acts for all agents at once: there is no order to report")
+    n_envs = venv.num_envs
+    n = int(venv.observation_space["obs"].shape[0])  # type: ignore[index]
+    agent_position = np.zeros((n, n), dtype=np.int64)
+    role_counts: np.ndarray | None = None
+    leader_first = leader_steps = n_steps = episodes = 0
+    obs = venv.reset()
+    leaders = _leaders(venv.unwrapped.reset_infos)
+    starts = np.ones(n_envs, dtype=bool)
+    history = length = None
+    action_space = model.action_space
+    with th.no_grad():
+        while episodes < n_episodes:
+            obs_t: Any = obs_as_tensor(obs, policy.device)  # type: ignore[arg-type]
+            if policy.uses_history:
+                history, length = policy.advance_history(history, length, obs_t["obs"],
+                                                         th.as_tensor(starts, device=policy.device))
+            out = policy.act(obs_t, history, length, deterministic=deterministic)
+            order = out.order.cpu().numpy()  # (n_envs, n): order[:, k] = agent at position k
+            np.add.at(agent_position, (order, np.broadcast_to(np.arange(n), order.shape)), 1)
+            if out.roles is not None and policy.role_mode != "none":
+                roles = out.roles.argmax(-1).cpu().numpy()  # (n_envs, n) per agent
+                if role_counts is None:
+                    role_counts = np.zeros((out.roles.shape[-1], n), dtype=np.int64)
+                position_roles = np.take_along_axis(roles, order, 1)  # (n_envs, n): role of the k-th actor
+                np.add.at(role_counts, (position_roles, np.broadcast_to(np.arange(n), order.shape)), 1)
+            for i, leader in enumerate(leaders):
+                if leader is not None:
+                    leader_steps += 1
+                    leader_first += int(order[i, 0] == leader)
+            n_steps += n_envs
+            actions = out.actions.cpu().numpy().reshape((n_envs, *action_space.shape))  # type: ignore[misc]
+            if isinstance(action_space, spaces.Box):
+                actions = np.clip(actions, action_space.low, action_space.high)
+            obs, _, starts, infos = venv.step(actions)
+            reset_infos = venv.unwrapped.reset_infos
+            leaders = _leaders([reset_infos[i] if starts[i] else infos[i] for i in range(n_envs)])
+            episodes += int(starts.sum())
+    return OrderStats(agent_position, role_counts, leader_first if leader_steps else None, leader_steps,
+                      n_steps, episodes)
+
+
+def plot_order_stats(stats: OrderStats, path: str | Path, title: str = "") -> Path:
+    """Heat-maps of the agent (and role) frequencies per position, saved as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [("agent", stats.agent_position)]
+    if stats.role_position is not None:
+        panels.append(("role", stats.role_position))
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.8), squeeze=False)
+    for ax, (name, counts) in zip(axes[0], panels):
+        freq = stats.frequencies(counts)
+        image = ax.imshow(freq, vmin=0, vmax=1, cmap="viridis", aspect="auto")
+        ax.set_xlabel("position in the order")
+        ax.set_ylabel(name)
+        ax.set_xticks(range(freq.shape[1]))
+        ax.set_yticks(range(freq.shape[0]))
+        if freq.size <= 100:
+            for (r, c), v in np.ndenumerate(freq):
+                ax.text(c, r, f"{v:.2f}", ha="center", va="center", color="white" if v < 0.6 else "black", fontsize=8)
+        fig.colorbar(image, ax=ax, fraction=0.046)
+    subtitle = "" if stats.leader_first_rate is None else f"leader first {stats.leader_first_rate:.2f}"
+    fig.suptitle(" - ".join(t for t in (title, subtitle) if t))
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)

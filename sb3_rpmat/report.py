@@ -1,0 +1,214 @@
+"""Comparison report over many run folders (algorithms x seeds), following the paper's protocol.
+
+* Final performance of a run = the mean of its last 5 evaluations (each evaluation = the mean
+  return over its episodes); per (env, algorithm): mean +/- std over runs (seeds), the std
+  being the population std (``np.std``, ddof 0).
+* IQM (interquartile mean, as rliable's ``trim_mean(x, 0.25)``) of the final scores with a
+  percentile bootstrap 95% confidence interval over runs, where there are at least
+  ``min_runs_iqm`` runs. Implemented here with numpy (no rliable dependency).
+* Learning curves: the mean evaluation return over runs against env steps, with a bootstrap 95%
+  confidence band of that mean, one panel per env.
+
+Runs are found by their ``evaluations.npz`` (written by ``EvalCallback``); the algorithm, env
+and seed come from ``config.yml`` when present, else from the folder names
+``<algo>/<env>_<k>``.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+LAST_N = 5
+
+
+@dataclass
+class Run:
+    """One run's evaluation history."""
+
+    path: Path
+    algo: str
+    env: str
+    seed: int | None
+    timesteps: np.ndarray  # (T,)
+    returns: np.ndarray  # (T,) mean return of each evaluation
+
+    def final(self, last: int = LAST_N) -> float:
+        """Mean of the last ``last`` evaluations (all of them when there are fewer)."""
+        return float(np.mean(self.returns[-last:]))
+
+
+def load_run(path: Path) -> Run:
+    """Read one run folder (``evaluations.npz`` plus ``config.yml`` if there)."""
+    path = Path(path)
+    with np.load(path / "evaluations.npz") as data:
+        timesteps = np.asarray(data["timesteps"], dtype=np.int64)
+        results = np.asarray(data["results"], dtype=float)
+    returns = results.reshape(len(timesteps), -1).mean(axis=1) if len(timesteps) else np.zeros(0)
+    config: dict = {}
+    if (path / "config.yml").is_file():
+        config = yaml.safe_load((path / "config.yml").read_text()) or {}
+    env = config.get("env") or path.name.rsplit("_", 1)[0]
+    return Run(path, config.get("algo") or path.parent.name, env, config.get("seed"), timesteps, returns)
+
+
+def find_runs(paths: Iterable[str | Path]) -> list[Run]:
+    """Every run folder at or below ``paths`` (a run folder, ``logs/<algo>`` or ``logs/``)."""
+    found: dict[Path, Run] = {}
+    for root in map(Path, paths):
+        if not root.exists():
+            raise FileNotFoundError(f"{root} not found")
+        for npz in sorted([root / "evaluations.npz"] if (root / "evaluations.npz").is_file()
+                          else root.rglob("evaluations.npz")):
+            run = load_run(npz.parent)
+            if len(run.timesteps):
+                found[npz.parent.resolve()] = run
+    if not found:
+        raise FileNotFoundError(f"no evaluations.npz under {', '.join(map(str, paths))}")
+    return list(found.values())
+
+
+# -------------------------------------------------------------------------------- statistics
+def iqm(scores: np.ndarray, axis: int = -1) -> np.ndarray:
+    """Interquartile mean: drop ``int(0.25 n)`` scores at each end, average the rest (scipy's ``trim_mean``)."""
+    scores = np.sort(np.asarray(scores, dtype=float), axis=axis)
+    n = scores.shape[axis]
+    cut = int(0.25 * n)
+    return np.take(scores, np.arange(cut, n - cut), axis=axis).mean(axis=axis)
+
+
+def bootstrap_ci(scores: Sequence[float] | np.ndarray, statistic=iqm, n_boot: int = 2000, confidence: float = 0.95,
+                 seed: int = 0) -> tuple[float, float]:
+    """Percentile bootstrap interval of ``statistic`` over resampled runs.
+
+    :param statistic: maps an ``(n_boot, n)`` array to ``(n_boot,)`` along the last axis
+    """
+    values = np.asarray(scores, dtype=float)
+    rng = np.random.default_rng(seed)
+    samples = values[rng.integers(len(values), size=(n_boot, len(values)))]
+    stats = statistic(samples, axis=-1)
+    alpha = (1 - confidence) / 2
+    low, high = np.quantile(stats, [alpha, 1 - alpha])
+    return float(low), float(high)
+
+
+def align(runs: Sequence[Run]) -> tuple[np.ndarray, np.ndarray]:
+    """Curves on a common grid: the evaluation steps of the shortest run (others interpolated).
+
+    :return: ``(grid (T,), values (n_runs, T))``
+    """
+    grid = min((r.timesteps for r in runs), key=len)
+    values = np.stack([np.interp(grid, r.timesteps, r.returns) for r in runs])
+    return grid, values
+
+
+@dataclass
+class Row:
+    """One (env, algorithm) line of the table."""
+
+    env: str
+    algo: str
+    n_runs: int
+    steps: tuple[int, int]  # smallest and largest final evaluation step
+    mean: float
+    std: float
+    iqm: float | None
+    ci: tuple[float, float] | None
+    short: bool  # some run has fewer than LAST_N evaluations
+    scores: list[float]
+
+
+def summarize(runs: Sequence[Run], last: int = LAST_N, min_runs_iqm: int = 4, n_boot: int = 2000,
+              seed: int = 0) -> list[Row]:
+    """One :class:`Row` per (env, algorithm), sorted by env then algorithm."""
+    groups: dict[tuple[str, str], list[Run]] = {}
+    for run in runs:
+        groups.setdefault((run.env, run.algo), []).append(run)
+    rows = []
+    for (env, algo), members in sorted(groups.items()):
+        scores = np.array([r.final(last) for r in members])
+        enough = len(scores) >= min_runs_iqm
+        last_steps = [int(r.timesteps[-1]) for r in members]
+        rows.append(Row(
+            env, algo, len(scores), (min(last_steps), max(last_steps)),
+            float(scores.mean()), float(scores.std()), float(iqm(scores)) if enough else None,
+            bootstrap_ci(scores, iqm, n_boot, seed=seed) if enough else None,
+            any(len(r.returns) < last for r in members), scores.tolist(),
+        ))
+    return rows
+
+
+def markdown_table(rows: Sequence[Row], last: int = LAST_N) -> str:
+    """The paper-style table: final return mean +/- std over seeds, and IQM [95% CI]."""
+    lines = ["| env | algorithm | runs | steps | final return (mean ± std) | IQM [95% CI] |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        steps = f"{r.steps[0]:,}" if r.steps[0] == r.steps[1] else f"{r.steps[0]:,}–{r.steps[1]:,}"
+        iqm_text = "—" if r.iqm is None else f"{r.iqm:.3f} [{r.ci[0]:.3f}, {r.ci[1]:.3f}]"  # type: ignore[index]
+        final = f"{r.mean:.3f} ± {r.std:.3f}{' †' if r.short else ''}"
+        lines.append(f"| {r.env} | {r.algo} | {r.n_runs} | {steps} | {final} | {iqm_text} |")
+    lines += ["", f"Final return of a run = mean of its last {last} evaluations; ± is the std over runs (ddof 0). "
+              "IQM = interquartile mean over runs, percentile bootstrap 95% CI (shown from 4 runs)."]
+    if any(r.short for r in rows):
+        lines.append(f"† some runs have fewer than {last} evaluations: their final return averages all they have.")
+    return "\n".join(lines)
+
+
+def plot_curves(runs: Sequence[Run], path: str | Path, n_boot: int = 1000, seed: int = 0) -> Path:
+    """Learning curves: mean over runs and a bootstrap 95% band, one panel per env."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    env_names = sorted({r.env for r in runs})
+    fig, axes = plt.subplots(1, len(env_names), figsize=(5.5 * len(env_names), 4), squeeze=False)
+    rng = np.random.default_rng(seed)
+    for ax, env in zip(axes[0], env_names):
+        for algo in sorted({r.algo for r in runs if r.env == env}):
+            grid, values = align([r for r in runs if r.env == env and r.algo == algo])
+            mean = values.mean(axis=0)
+            line = ax.plot(grid, mean, label=f"{algo} ({len(values)})")[0]
+            if len(values) > 1:
+                boot = values[rng.integers(len(values), size=(n_boot, len(values)))].mean(axis=1)  # (n_boot, T)
+                low, high = np.quantile(boot, [0.025, 0.975], axis=0)
+                ax.fill_between(grid, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
+        ax.set_title(env)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("evaluation return")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def build_report(paths: Iterable[str | Path], out_dir: str | Path, last: int = LAST_N, min_runs_iqm: int = 4,
+                 seed: int = 0) -> dict[str, Path | str | list[Row]]:
+    """Write ``report.md``, ``learning_curves.png`` and ``final_scores.csv`` into ``out_dir``.
+
+    :return: ``{"markdown": text, "rows": rows, "report": path, "curves": path, "scores": path}``
+    """
+    runs = find_runs(paths)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = summarize(runs, last, min_runs_iqm, seed=seed)
+    curves = plot_curves(runs, out / "learning_curves.png", seed=seed)
+    scores = out / "final_scores.csv"
+    with open(scores, "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["env", "algo", "seed", "run", "evaluations", "last_step", f"final_last{last}"])
+        for run in sorted(runs, key=lambda r: (r.env, r.algo, str(r.path))):
+            writer.writerow([run.env, run.algo, run.seed, run.path, len(run.returns), int(run.timesteps[-1]),
+                             f"{run.final(last):.6g}"])
+    text = "\n".join(["# Comparison report", "", markdown_table(rows, last), "",
+                      f"![learning curves]({curves.name})", ""])
+    report = out / "report.md"
+    report.write_text(text)
+    return {"markdown": text, "rows": rows, "report": report, "curves": curves, "scores": scores}
