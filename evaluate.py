@@ -1,0 +1,122 @@
+"""Evaluate a trained run (or a checkpoint zip), show its agent order, record a video, or compare runs.
+
+    python evaluate.py logs/rpmat/ant8x1_1                      # 32 deterministic episodes of the final model
+    python evaluate.py logs/rpmat/ant8x1_1 --best --stochastic -n 10
+    python evaluate.py logs/rpmat/order_game_1 --orders         # who acts first; leader-first rate
+    python evaluate.py logs/rpmat/ant8x1_1 --video ant.mp4      # headless: MUJOCO_GL=egl (the default on Linux)
+    python evaluate.py some.zip --env order_game --env-kwargs n_agents:2
+    python evaluate.py --report logs/rpmat logs/mat logs/mappo --out report/
+
+Models load with stable_baselines3.PPO.load for every algorithm of this project. Loading a zip
+runs pickled code: only load checkpoints you trust.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch as th
+
+from sb3_rpmat import experiment, orders, report
+from sb3_rpmat.experiment import ExperimentError
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    arg = parser.add_argument
+    arg("path", nargs="?", help="a run folder made by train.py, or a model zip (loading runs pickled code)")
+    arg("-n", "--n-episodes", type=int, default=32, help="evaluation episodes (the paper: 32)")
+    arg("--deterministic", action=argparse.BooleanOptionalAction, default=True,
+        help="greedy actions and order (--no-deterministic or --stochastic: sample them)")
+    arg("--stochastic", dest="deterministic", action="store_false", help="same as --no-deterministic")
+    which = parser.add_mutually_exclusive_group()
+    which.add_argument("--best", dest="which", action="store_const", const="best", default="final",
+                       help="in a run folder, load best_model.zip instead of the final model")
+    which.add_argument("--last-checkpoint", dest="which", action="store_const", const="last",
+                       help="in a run folder, load the latest rl_model_<N>_steps.zip")
+    arg("--env", default=None, help="env name (needed for a zip outside a run folder; else the run's)")
+    arg("--env-kwargs", nargs="+", default=(), metavar="KEY:VALUE", help="env keywords over the run's")
+    arg("--n-envs", type=int, default=1, help="parallel evaluation envs")
+    arg("--seed", type=int, default=0, help="seed of the evaluation envs")
+    arg("--device", default="cpu", help="torch device")
+    arg("--orders", action="store_true", help="order / role statistics: a table and a heat-map PNG")
+    arg("--orders-png", default=None, help="where to write the heat-map (default: <run folder>/orders.png)")
+    arg("--video", default=None, metavar="OUT",
+        help="render one episode to OUT (.mp4 needs imageio-ffmpeg; .gif uses Pillow)")
+    arg("--video-length", type=int, default=1000, help="at most this many frames")
+    arg("--report", nargs="+", default=None, metavar="DIR", help="comparison report over these run folders / log roots")
+    arg("--out", default="report", help="folder for the report's report.md, learning_curves.png, final_scores.csv")
+    return parser.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Do what the flags ask; return what was computed (for tests)."""
+    # 1. comparison report over many run folders
+    if args.report:
+        try:
+            result = report.build_report(args.report, args.out)
+        except FileNotFoundError as exc:
+            raise ExperimentError(str(exc)) from None
+        print(result["markdown"])
+        print(f"wrote {result['report']}, {result['curves']}, {result['scores']}")
+        return result
+    if args.path is None:
+        raise ExperimentError("give a run folder or a zip to evaluate, or --report DIR [DIR ...]")
+
+    # 2. load the model and rebuild its env (frozen normalisation statistics, raw rewards)
+    th.set_num_threads(1)
+    run = experiment.load_run(args.path, args.which, args.env, experiment.parse_pairs(args.env_kwargs, "--env-kwargs"),
+                              args.device)
+    venv = run.make_env(args.n_envs, args.seed)
+    print(f"{run.checkpoint} ({run.algo or type(run.model.policy).__name__}) on {run.env}"
+          + (f" {run.env_kwargs}" if run.env_kwargs else "")
+          + (f", statistics {run.stats_path.name}" if run.stats_path else ""))
+
+    # 3. returns, lengths and the env's own metric
+    result = experiment.evaluate(run.model, venv, args.n_episodes, args.deterministic)
+    returns, lengths = result["returns"], result["lengths"]
+    mode = "deterministic" if args.deterministic else "stochastic"
+    print(f"{len(returns)} {mode} episodes: return {returns.mean():.3f} +/- {returns.std():.3f}, "
+          f"length {lengths.mean():.1f} +/- {lengths.std():.1f}")
+    for key, values in result["metrics"].items():
+        label = {"won": "win rate", "is_success": "success rate"}.get(key, f"mean {key}")
+        print(f"{label}: {values.mean():.3f}")
+    if run.env == "order_game":
+        per_step = returns / np.maximum(lengths, 1)
+        print(f"reward per step: {per_step.mean():.3f} (optimum 1; see envs.order_game.expected_rewards)")
+
+    # 4. who acts when
+    if args.orders:
+        try:
+            stats = orders.collect_order_stats(run.model, venv, args.n_episodes, args.deterministic)
+        except ValueError as exc:
+            raise ExperimentError(f"--orders: {exc}") from None
+        png = Path(args.orders_png) if args.orders_png else (run.checkpoint.parent / "orders.png")
+        orders.plot_order_stats(stats, png, title=f"{run.algo or ''} {run.env}".strip())
+        print(stats.markdown())
+        print(f"heat-map: {png}")
+        result["orders"] = stats
+    venv.close()
+
+    # 5. a video of one episode
+    if args.video:
+        frames = experiment.record_video(run, Path(args.video), args.video_length, args.deterministic, args.seed)
+        print(f"video: {args.video} ({frames} frames)")
+        result["video_frames"] = frames
+    return result
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        return run(args)
+    except ExperimentError as exc:
+        print(f"evaluate.py: error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,192 @@
+"""evaluate.py: loading runs and zips with PPO.load, metrics, order statistics, videos, bad input."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+import envs
+from sb3_rpmat import experiment, orders
+from sb3_rpmat.experiment import ExperimentError
+from sb3_rpmat.presets import make_model
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+import evaluate  # noqa: E402
+import train  # noqa: E402
+
+GAME = {"n_agents": 2, "episode_length": 4}
+
+
+def _train(algo: str, folder: Path) -> Path:
+    argv = ["--algo", algo, "--env", "order_game", "--env-kwargs", "n_agents:2", "episode_length:4", "-n", "256",
+            "--hyperparams", "n_envs:2", "n_steps:32", "batch_size:32", "n_epochs:1", "--eval-freq", "128",
+            "--eval-episodes", "2", "--save-freq", "128", "--no-progress", "--verbose", "0", "--seed", "0",
+            "-f", str(folder)]
+    return train.main(argv)["run_dir"]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> dict[str, Path]:
+    folder = tmp_path_factory.mktemp("logs")
+    return {algo: _train(algo, folder) for algo in ("rpmat", "mappo")}
+
+
+def test_evaluate_run_folder(runs, capsys):
+    result = evaluate.main([str(runs["rpmat"]), "-n", "6"])
+    assert len(result["returns"]) == 6 and set(result["lengths"].tolist()) == {4}
+    assert np.all((result["returns"] >= 0) & (result["returns"] <= 4))  # reward per step is in [0, 1]
+    out = capsys.readouterr().out
+    assert "6 deterministic episodes: return" in out and "reward per step" in out
+
+
+@pytest.mark.parametrize("flags, checkpoint", [([], "order_game.zip"), (["--best"], "best_model.zip"),
+                                                (["--last-checkpoint"], "rl_model_256_steps.zip")])
+def test_which_checkpoint(runs, flags, checkpoint):
+    run = experiment.load_run(runs["mappo"], {"--best": "best", "--last-checkpoint": "last"}.get(
+        flags[0] if flags else "", "final"))
+    assert run.checkpoint.name == checkpoint
+    result = evaluate.main([str(runs["mappo"]), "-n", "2", "--stochastic", *flags])
+    assert len(result["returns"]) == 2
+
+
+def test_zip_inside_and_outside_a_run_folder(runs, tmp_path, capsys):
+    assert len(evaluate.main([str(runs["rpmat"] / "rl_model_128_steps.zip"), "-n", "2"])["returns"]) == 2
+    bare = tmp_path / "model.zip"
+    shutil.copy(runs["rpmat"] / "order_game.zip", bare)
+    with pytest.raises(SystemExit):
+        evaluate.main([str(bare)])
+    assert "pass --env" in capsys.readouterr().err
+    result = evaluate.main([str(bare), "--env", "order_game", "--env-kwargs", "n_agents:2", "episode_length:4",
+                            "-n", "2"])
+    assert len(result["returns"]) == 2
+
+
+def _bad_run_folder(runs: Path, tmp_path: Path, algo: str) -> Path:
+    copy = tmp_path / "copy"
+    shutil.copytree(runs, copy)
+    config = yaml.safe_load((copy / "config.yml").read_text())
+    config["algo"] = algo
+    (copy / "config.yml").write_text(yaml.safe_dump(config))
+    return copy
+
+
+def _not_a_model(tmp_path: Path) -> Path:
+    path = tmp_path / "broken.zip"
+    with zipfile.ZipFile(path, "w") as zf:
+        zf.writestr("data", "{not json")
+    return path
+
+
+@pytest.mark.parametrize(
+    "make_argv, message",
+    [
+        (lambda runs, tmp: [str(tmp / "missing.zip")], "not found"),
+        (lambda runs, tmp: [str(tmp / "garbage.zip"), "--env", "order_game"], "is not a model zip"),
+        (lambda runs, tmp: [str(_not_a_model(tmp)), "--env", "order_game"], "cannot load"),
+        (lambda runs, tmp: [str(runs["rpmat"]), "--env-kwargs", "n_agents:3"], "observation space mismatch"),
+        (lambda runs, tmp: [str(runs["rpmat"]), "--env", "spread"], "space mismatch"),
+        (lambda runs, tmp: [str(_bad_run_folder(runs["rpmat"], tmp, "nope"))], "unknown algorithm 'nope'"),
+        (lambda runs, tmp: [str(tmp)], "no config.yml"),
+        (lambda runs, tmp: [str(runs["mappo"]), "--orders"], "no order to report"),
+        (lambda runs, tmp: [str(runs["rpmat"]), "-n", "1", "--video", str(tmp / "v.gif")], "cannot render"),
+        (lambda runs, tmp: [], "give a run folder"),
+        (lambda runs, tmp: ["--report", str(tmp)], "no evaluations.npz"),
+    ],
+)
+def test_bad_input_is_one_line_and_nonzero(runs, tmp_path, capsys, make_argv, message):
+    (tmp_path / "garbage.zip").write_bytes(b"this is not a zip file")
+    with pytest.raises(SystemExit) as exc:
+        evaluate.main(make_argv(runs, tmp_path))
+    assert exc.value.code != 0
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1, err
+
+
+def test_bad_input_subprocess_has_no_traceback(tmp_path):
+    proc = subprocess.run([sys.executable, str(ROOT / "evaluate.py"), str(tmp_path / "missing.zip")],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines()[-1] == f"evaluate.py: error: {tmp_path / 'missing.zip'} not found"
+    assert "Traceback" not in proc.stderr
+
+
+# ----------------------------------------------------------------------------- order statistics
+def _order_env(n_envs: int = 3, seed: int = 5):
+    return experiment.make_env("order_game", GAME, n_envs=n_envs, seed=seed)
+
+
+def _hand_count_leader_first(n_envs: int, seed: int, n_steps_per_env: int, first_agent: int) -> int:
+    """Steps whose leader is ``first_agent``: the leaders do not depend on the actions, so replay the envs."""
+    venv = _order_env(n_envs, seed)
+    venv.reset()
+    count = 0
+    for _ in range(n_steps_per_env):
+        leaders = [e.unwrapped.par_env.leader for e in venv.envs]
+        count += sum(int(leader == first_agent) for leader in leaders)
+        venv.step(np.zeros((n_envs, 2), dtype=np.int64))
+    return count
+
+
+def test_orders_fixed_order_is_diagonal_and_leader_first_matches_hand_count():
+    venv = _order_env()
+    model = make_model("mat", venv, n_steps=8, batch_size=8)
+    stats = orders.collect_order_stats(model, venv, n_episodes=6)
+    steps_per_env = stats.n_steps // 3
+    np.testing.assert_array_equal(stats.agent_position, np.diag([stats.n_steps] * 2))  # agent k at position k
+    assert stats.role_position is None
+    assert stats.leader_steps == stats.n_steps
+    assert stats.leader_first == _hand_count_leader_first(3, 5, steps_per_env, first_agent=0)
+
+
+def test_orders_counts_are_permutations_and_fix_roles_are_agent_ids(tmp_path):
+    venv = _order_env()
+    model = make_model("rpmat_fix", venv, n_steps=8, batch_size=8)
+    stats = orders.collect_order_stats(model, venv, n_episodes=6, deterministic=False)
+    assert stats.n_episodes >= 6 and stats.n_steps % 4 == 0
+    for axis in (0, 1):  # every step puts each agent at one position and one agent at each position
+        np.testing.assert_array_equal(stats.agent_position.sum(axis=axis), [stats.n_steps] * 2)
+    np.testing.assert_array_equal(stats.role_position, stats.agent_position)  # RPMAT-Fix: role = agent id
+    assert 0.0 <= stats.leader_first_rate <= 1.0
+    assert "leader-first rate" in stats.markdown() and "| agent 1 |" in stats.markdown()
+    png = orders.plot_order_stats(stats, tmp_path / "orders.png", title="rpmat_fix")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_evaluate_orders_flag_writes_heat_map(runs, tmp_path, capsys):
+    png = tmp_path / "heat.png"
+    result = evaluate.main([str(runs["rpmat"]), "-n", "4", "--orders", "--orders-png", str(png)])
+    stats = result["orders"]
+    assert stats.role_position is not None and stats.role_position.sum() == stats.n_steps * 2
+    assert png.is_file()
+    assert "leader-first rate" in capsys.readouterr().out
+
+
+# ------------------------------------------------------------------------------------- video
+def test_video_gif_of_ant(tmp_path):
+    pytest.importorskip("imageio")
+    venv = DummyVecEnv([lambda: envs.make_env("ant8x1")])
+    run_dir = tmp_path / "rpmat" / "ant8x1_1"
+    run_dir.mkdir(parents=True)
+    make_model("rpmat", venv, n_steps=8, batch_size=8).save(run_dir / "ant8x1.zip")
+    experiment.save_config(run_dir, {"algo": "rpmat", "env": "ant8x1", "env_kwargs": {}, "seed": 0,
+                                     "hyperparams": {}})
+    run = experiment.load_run(run_dir)
+    try:
+        frames = experiment.record_video(run, tmp_path / "ant.gif", max_frames=3)
+    except ExperimentError as exc:  # no EGL on this machine
+        pytest.skip(f"headless rendering unavailable: {exc}")
+    assert frames == 3 and (tmp_path / "ant.gif").read_bytes()[:3] == b"GIF"
+    try:
+        import imageio_ffmpeg  # noqa: F401
+    except ImportError:
+        with pytest.raises(ExperimentError, match="imageio-ffmpeg"):
+            experiment.record_video(run, tmp_path / "ant.mp4", max_frames=2)

@@ -1,0 +1,104 @@
+"""The comparison report: paper table protocol, IQM with bootstrap intervals, learning curves."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from sb3_rpmat import report
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+import evaluate  # noqa: E402
+
+
+def write_run(root: Path, algo: str, env: str, k: int, results: np.ndarray, timesteps=None, config: bool = True):
+    """A run folder as train.py leaves it: evaluations.npz (+ config.yml)."""
+    run = root / algo / f"{env}_{k}"
+    run.mkdir(parents=True)
+    timesteps = np.arange(1, len(results) + 1) * 1000 if timesteps is None else np.asarray(timesteps)
+    np.savez(run / "evaluations.npz", timesteps=timesteps, results=results,
+             ep_lengths=np.full(results.shape, 10))
+    if config:
+        (run / "config.yml").write_text(yaml.safe_dump({"algo": algo, "env": env, "seed": k, "hyperparams": {}}))
+    return run
+
+
+@pytest.fixture
+def logs(tmp_path):
+    """Two algorithms x 5 seeds on one env (10 evaluations of 4 episodes), 3 seeds of one on another."""
+    rng = np.random.default_rng(0)
+    data = {}
+    for algo, offset in (("rpmat", 1.0), ("mat", 0.0)):
+        for k in range(1, 6):
+            results = offset + rng.normal(size=(10, 4)) + np.linspace(0, 2, 10)[:, None]
+            write_run(tmp_path / "logs", algo, "ant8x1", k, results)
+            data.setdefault(("ant8x1", algo), []).append(results)
+    for k in range(1, 4):
+        results = rng.uniform(size=(7, 3))
+        write_run(tmp_path / "logs", "mappo", "order_game", k, results)
+        data.setdefault(("order_game", "mappo"), []).append(results)
+    return tmp_path / "logs", data
+
+
+def test_table_is_mean_of_last_five_evaluations_then_mean_std_over_seeds(logs):
+    root, data = logs
+    rows = {(r.env, r.algo): r for r in report.summarize(report.find_runs([root]))}
+    assert set(rows) == set(data)
+    for key, runs in data.items():
+        finals = [np.mean([np.mean(evaluation) for evaluation in results[-5:]]) for results in runs]
+        row = rows[key]
+        assert row.n_runs == len(runs)
+        assert row.mean == pytest.approx(np.mean(finals), abs=1e-12)
+        assert row.std == pytest.approx(np.sqrt(np.mean((np.array(finals) - np.mean(finals)) ** 2)), abs=1e-12)
+        assert sorted(row.scores) == pytest.approx(sorted(finals))
+    assert rows[("ant8x1", "rpmat")].steps == (10_000, 10_000)
+    assert rows[("ant8x1", "rpmat")].iqm is not None and rows[("order_game", "mappo")].iqm is None  # 3 < 4 runs
+    table = report.markdown_table(list(rows.values()))
+    row = rows[("ant8x1", "mat")]
+    assert f"| ant8x1 | mat | 5 | 10,000 | {row.mean:.3f} ± {row.std:.3f} | {row.iqm:.3f} [" in table
+
+
+def test_iqm_and_bootstrap():
+    assert report.iqm(np.array([100.0, 1, 2, 3, 4, 5, 6, -50])) == pytest.approx(3.5)  # drops 2 at each end
+    assert report.iqm(np.array([1.0, 2, 3])) == pytest.approx(2.0)  # int(0.75) = 0 dropped
+    scipy_stats = pytest.importorskip("scipy.stats")
+    x = np.random.default_rng(1).normal(size=(13,))
+    assert report.iqm(x) == pytest.approx(scipy_stats.trim_mean(x, 0.25))
+    low, high = report.bootstrap_ci(x, seed=3)
+    assert low <= report.iqm(x) <= high
+    assert report.bootstrap_ci(x, seed=3) == (low, high)  # seeded
+    assert report.bootstrap_ci([2.0] * 6) == (2.0, 2.0)
+    wide = report.bootstrap_ci(x[:5], seed=0)
+    narrow = report.bootstrap_ci(np.tile(x[:5], 20), seed=0)
+    assert narrow[1] - narrow[0] < wide[1] - wide[0]
+
+
+def test_short_runs_are_flagged_and_unequal_grids_are_aligned(tmp_path):
+    write_run(tmp_path, "pmat", "spread", 1, np.ones((3, 2)), config=False)
+    write_run(tmp_path, "pmat", "spread", 2, np.array([[0.0], [2.0], [4.0], [6.0]]), timesteps=[0, 2000, 4000, 6000])
+    runs = report.find_runs([tmp_path / "pmat"])
+    assert {(r.algo, r.env) for r in runs} == {("pmat", "spread")}  # names from the folders
+    (row,) = report.summarize(runs)
+    assert row.short and row.mean == pytest.approx((1.0 + 3.0) / 2)
+    assert "†" in report.markdown_table([row])
+    grid, values = report.align(runs)
+    np.testing.assert_array_equal(grid, [1000, 2000, 3000])
+    np.testing.assert_allclose(values[1], [1.0, 2.0, 3.0])  # interpolated onto the shorter run's steps
+
+
+def test_build_report_through_evaluate(logs, tmp_path, capsys):
+    root, _ = logs
+    out = tmp_path / "out"
+    result = evaluate.main(["--report", str(root / "rpmat"), str(root / "mat"), str(root / "mappo"),
+                            "--out", str(out)])
+    for name in ("report.md", "learning_curves.png", "final_scores.csv"):
+        assert (out / name).is_file()
+    assert (out / "learning_curves.png").read_bytes()[:4] == b"\x89PNG"
+    assert len((out / "final_scores.csv").read_text().splitlines()) == 1 + 13
+    assert "| order_game | mappo | 3 |" in result["markdown"]
+    assert "Comparison report" in capsys.readouterr().out
