@@ -48,6 +48,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="render one episode to OUT (.mp4 needs imageio-ffmpeg; .gif uses Pillow)")
     arg("--video-length", type=int, default=1000, help="at most this many frames")
     arg("--report", nargs="+", default=None, metavar="DIR", help="comparison report over these run folders / log roots")
+    arg("--metric", choices=sorted(report.METRICS), default="return",
+        help="what the report compares: evaluation return, or success (SMAX win / GRF score rate)")
     arg("--out", default="report", help="folder for the report's report.md, learning_curves.png, final_scores.csv")
     return parser.parse_args(argv)
 
@@ -57,7 +59,7 @@ def run(args: argparse.Namespace) -> dict:
     # 1. comparison report over many run folders
     if args.report:
         try:
-            result = report.build_report(args.report, args.out)
+            result = report.build_report(args.report, args.out, metric=args.metric)
         except FileNotFoundError as exc:
             raise ExperimentError(str(exc)) from None
         print(result["markdown"])

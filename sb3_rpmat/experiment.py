@@ -35,6 +35,7 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+import gymnasium
 import numpy as np
 import yaml
 from stable_baselines3 import PPO
@@ -56,7 +57,9 @@ EXPERIMENT_KEYS = ("n_timesteps", "n_envs", "normalize", "normalize_kwargs", "en
 RESERVED_KEYS = ("policy", "env", "seed", "device", "verbose", "tensorboard_log", "_init_setup_model")
 SCHEDULE_KEYS = ("learning_rate", "clip_range", "clip_range_vf")
 #: info keys reported as an env metric by :func:`evaluate` (read at the end of each episode)
-METRIC_KEYS = ("won", "score", "goal", "is_success")
+METRIC_KEYS = ("won", "score", "goal")
+#: the first of these info keys becomes ``info["is_success"]``, which EvalCallback saves as ``successes``
+SUCCESS_KEYS = ("won", "score")
 VEC_ENVS: dict[str, type[DummyVecEnv] | type[SubprocVecEnv]] = {"dummy": DummyVecEnv, "subproc": SubprocVecEnv}
 CHECKPOINT_RE = re.compile(r"^(?P<prefix>.+)_(?P<steps>\d+)_steps\.zip$")
 
@@ -362,11 +365,27 @@ class JointVecNormalize(VecNormalize):
         return self._keep_ids(super().unnormalize_obs(obs), obs)
 
 
-def _make_env(name: str, env_kwargs: Mapping[str, Any]) -> envs.JointEnv:
+class SuccessInfo(gymnasium.Wrapper):
+    """Copy the env's own episode metric (SMAX ``won``, GRF ``score``) to ``info["is_success"]``.
+
+    ``EvalCallback`` then stores it in ``evaluations.npz`` as ``successes`` (win / score rate per
+    evaluation), which the report can compare instead of returns.
+    """
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if "is_success" not in info:
+            key = next((k for k in SUCCESS_KEYS if k in info), None)
+            if key is not None:
+                info["is_success"] = float(info[key])
+        return obs, reward, terminated, truncated, info
+
+
+def _make_env(name: str, env_kwargs: Mapping[str, Any]) -> gymnasium.Env:
     """Env factory run inside each worker; SubprocVecEnv workers ignore Ctrl-C (the main process saves)."""
     if multiprocessing.parent_process() is not None:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
-    return envs.make_env(name, **env_kwargs)
+    return SuccessInfo(envs.make_env(name, **env_kwargs))
 
 
 def check_env_name(name: str, env_kwargs: Mapping[str, Any], render_mode: str | None = None) -> None:

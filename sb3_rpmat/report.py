@@ -6,8 +6,12 @@
 * IQM (interquartile mean, as rliable's ``trim_mean(x, 0.25)``) of the final scores with a
   percentile bootstrap 95% confidence interval over runs, where there are at least
   ``min_runs_iqm`` runs. Implemented here with numpy (no rliable dependency).
-* Learning curves: the mean evaluation return over runs against env steps, with a bootstrap 95%
+* Learning curves: the mean evaluation score over runs against env steps, with a bootstrap 95%
   confidence band of that mean, one panel per env.
+
+The score is the evaluation return, or with ``metric="success"`` the success rate that
+``EvalCallback`` saves as ``successes`` (train.py maps SMAX's ``won`` and GRF's ``score`` to it):
+the paper's SMAC win rate and GRF score rate.
 
 Runs are found by their ``evaluations.npz`` (written by ``EvalCallback``); the algorithm, env
 and seed come from ``config.yml`` when present, else from the folder names
@@ -25,6 +29,7 @@ import numpy as np
 import yaml
 
 LAST_N = 5
+METRICS = {"return": "return", "success": "success rate"}
 
 
 @dataclass
@@ -36,28 +41,36 @@ class Run:
     env: str
     seed: int | None
     timesteps: np.ndarray  # (T,)
-    returns: np.ndarray  # (T,) mean return of each evaluation
+    values: np.ndarray  # (T,) mean score (return or success) of each evaluation
 
     def final(self, last: int = LAST_N) -> float:
         """Mean of the last ``last`` evaluations (all of them when there are fewer)."""
-        return float(np.mean(self.returns[-last:]))
+        return float(np.mean(self.values[-last:]))
 
 
-def load_run(path: Path) -> Run:
-    """Read one run folder (``evaluations.npz`` plus ``config.yml`` if there)."""
+def load_run(path: Path, metric: str = "return") -> Run:
+    """Read one run folder (``evaluations.npz`` plus ``config.yml`` if there).
+
+    :param metric: ``"return"`` (``results``) or ``"success"`` (``successes``)
+    """
     path = Path(path)
+    if metric not in METRICS:
+        raise ValueError(f"metric must be one of {', '.join(METRICS)}, got {metric!r}")
+    key = "results" if metric == "return" else "successes"
     with np.load(path / "evaluations.npz") as data:
+        if key not in data.files:
+            raise FileNotFoundError(f"{path / 'evaluations.npz'} has no {key} (the env reports no win or score)")
         timesteps = np.asarray(data["timesteps"], dtype=np.int64)
-        results = np.asarray(data["results"], dtype=float)
-    returns = results.reshape(len(timesteps), -1).mean(axis=1) if len(timesteps) else np.zeros(0)
+        results = np.asarray(data[key], dtype=float)
+    values = results.reshape(len(timesteps), -1).mean(axis=1) if len(timesteps) else np.zeros(0)
     config: dict = {}
     if (path / "config.yml").is_file():
         config = yaml.safe_load((path / "config.yml").read_text()) or {}
     env = config.get("env") or path.name.rsplit("_", 1)[0]
-    return Run(path, config.get("algo") or path.parent.name, env, config.get("seed"), timesteps, returns)
+    return Run(path, config.get("algo") or path.parent.name, env, config.get("seed"), timesteps, values)
 
 
-def find_runs(paths: Iterable[str | Path]) -> list[Run]:
+def find_runs(paths: Iterable[str | Path], metric: str = "return") -> list[Run]:
     """Every run folder at or below ``paths`` (a run folder, ``logs/<algo>`` or ``logs/``)."""
     found: dict[Path, Run] = {}
     for root in map(Path, paths):
@@ -65,7 +78,7 @@ def find_runs(paths: Iterable[str | Path]) -> list[Run]:
             raise FileNotFoundError(f"{root} not found")
         for npz in sorted([root / "evaluations.npz"] if (root / "evaluations.npz").is_file()
                           else root.rglob("evaluations.npz")):
-            run = load_run(npz.parent)
+            run = load_run(npz.parent, metric)
             if len(run.timesteps):
                 found[npz.parent.resolve()] = run
     if not found:
@@ -103,7 +116,7 @@ def align(runs: Sequence[Run]) -> tuple[np.ndarray, np.ndarray]:
     :return: ``(grid (T,), values (n_runs, T))``
     """
     grid = min((r.timesteps for r in runs), key=len)
-    values = np.stack([np.interp(grid, r.timesteps, r.returns) for r in runs])
+    values = np.stack([np.interp(grid, r.timesteps, r.values) for r in runs])
     return grid, values
 
 
@@ -138,28 +151,30 @@ def summarize(runs: Sequence[Run], last: int = LAST_N, min_runs_iqm: int = 4, n_
             env, algo, len(scores), (min(last_steps), max(last_steps)),
             float(scores.mean()), float(scores.std()), float(iqm(scores)) if enough else None,
             bootstrap_ci(scores, iqm, n_boot, seed=seed) if enough else None,
-            any(len(r.returns) < last for r in members), scores.tolist(),
+            any(len(r.values) < last for r in members), scores.tolist(),
         ))
     return rows
 
 
-def markdown_table(rows: Sequence[Row], last: int = LAST_N) -> str:
-    """The paper-style table: final return mean +/- std over seeds, and IQM [95% CI]."""
-    lines = ["| env | algorithm | runs | steps | final return (mean ± std) | IQM [95% CI] |",
+def markdown_table(rows: Sequence[Row], last: int = LAST_N, metric: str = "return") -> str:
+    """The paper-style table: final score mean +/- std over seeds, and IQM [95% CI]."""
+    name = METRICS[metric]
+    lines = [f"| env | algorithm | runs | steps | final {name} (mean ± std) | IQM [95% CI] |",
              "|---|---|---|---|---|---|"]
     for r in rows:
         steps = f"{r.steps[0]:,}" if r.steps[0] == r.steps[1] else f"{r.steps[0]:,}–{r.steps[1]:,}"
         iqm_text = "—" if r.iqm is None else f"{r.iqm:.3f} [{r.ci[0]:.3f}, {r.ci[1]:.3f}]"  # type: ignore[index]
         final = f"{r.mean:.3f} ± {r.std:.3f}{' †' if r.short else ''}"
         lines.append(f"| {r.env} | {r.algo} | {r.n_runs} | {steps} | {final} | {iqm_text} |")
-    lines += ["", f"Final return of a run = mean of its last {last} evaluations; ± is the std over runs (ddof 0). "
+    lines += ["", f"Final {name} of a run = mean of its last {last} evaluations; ± is the std over runs (ddof 0). "
               "IQM = interquartile mean over runs, percentile bootstrap 95% CI (shown from 4 runs)."]
     if any(r.short for r in rows):
-        lines.append(f"† some runs have fewer than {last} evaluations: their final return averages all they have.")
+        lines.append(f"† some runs have fewer than {last} evaluations: their final {name} averages all they have.")
     return "\n".join(lines)
 
 
-def plot_curves(runs: Sequence[Run], path: str | Path, n_boot: int = 1000, seed: int = 0) -> Path:
+def plot_curves(runs: Sequence[Run], path: str | Path, n_boot: int = 1000, seed: int = 0,
+                metric: str = "return") -> Path:
     """Learning curves: mean over runs and a bootstrap 95% band, one panel per env."""
     import matplotlib
 
@@ -180,7 +195,7 @@ def plot_curves(runs: Sequence[Run], path: str | Path, n_boot: int = 1000, seed:
                 ax.fill_between(grid, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
         ax.set_title(env)
         ax.set_xlabel("env steps")
-        ax.set_ylabel("evaluation return")
+        ax.set_ylabel(f"evaluation {METRICS[metric]}")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
@@ -190,24 +205,26 @@ def plot_curves(runs: Sequence[Run], path: str | Path, n_boot: int = 1000, seed:
 
 
 def build_report(paths: Iterable[str | Path], out_dir: str | Path, last: int = LAST_N, min_runs_iqm: int = 4,
-                 seed: int = 0) -> dict[str, Path | str | list[Row]]:
+                 seed: int = 0, metric: str = "return") -> dict[str, Path | str | list[Row]]:
     """Write ``report.md``, ``learning_curves.png`` and ``final_scores.csv`` into ``out_dir``.
 
+    :param paths: run folders, or folders above them (``logs/``, ``logs/<algo>``)
+    :param metric: ``"return"`` or ``"success"`` (win / score rate)
     :return: ``{"markdown": text, "rows": rows, "report": path, "curves": path, "scores": path}``
     """
-    runs = find_runs(paths)
+    runs = find_runs(paths, metric)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = summarize(runs, last, min_runs_iqm, seed=seed)
-    curves = plot_curves(runs, out / "learning_curves.png", seed=seed)
+    curves = plot_curves(runs, out / "learning_curves.png", seed=seed, metric=metric)
     scores = out / "final_scores.csv"
     with open(scores, "w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(["env", "algo", "seed", "run", "evaluations", "last_step", f"final_last{last}"])
         for run in sorted(runs, key=lambda r: (r.env, r.algo, str(r.path))):
-            writer.writerow([run.env, run.algo, run.seed, run.path, len(run.returns), int(run.timesteps[-1]),
+            writer.writerow([run.env, run.algo, run.seed, run.path, len(run.values), int(run.timesteps[-1]),
                              f"{run.final(last):.6g}"])
-    text = "\n".join(["# Comparison report", "", markdown_table(rows, last), "",
+    text = "\n".join(["# Comparison report", "", markdown_table(rows, last, metric), "",
                       f"![learning curves]({curves.name})", ""])
     report = out / "report.md"
     report.write_text(text)

@@ -16,13 +16,15 @@ sys.path.insert(0, str(ROOT))
 import evaluate  # noqa: E402
 
 
-def write_run(root: Path, algo: str, env: str, k: int, results: np.ndarray, timesteps=None, config: bool = True):
+def write_run(root: Path, algo: str, env: str, k: int, results: np.ndarray, timesteps=None, config: bool = True,
+              successes: np.ndarray | None = None):
     """A run folder as train.py leaves it: evaluations.npz (+ config.yml)."""
     run = root / algo / f"{env}_{k}"
     run.mkdir(parents=True)
     timesteps = np.arange(1, len(results) + 1) * 1000 if timesteps is None else np.asarray(timesteps)
+    extra = {} if successes is None else {"successes": successes}
     np.savez(run / "evaluations.npz", timesteps=timesteps, results=results,
-             ep_lengths=np.full(results.shape, 10))
+             ep_lengths=np.full(results.shape, 10), **extra)
     if config:
         (run / "config.yml").write_text(yaml.safe_dump({"algo": algo, "env": env, "seed": k, "hyperparams": {}}))
     return run
@@ -102,3 +104,17 @@ def test_build_report_through_evaluate(logs, tmp_path, capsys):
     assert len((out / "final_scores.csv").read_text().splitlines()) == 1 + 13
     assert "| order_game | mappo | 3 |" in result["markdown"]
     assert "Comparison report" in capsys.readouterr().out
+
+
+def test_success_metric_uses_saved_successes(tmp_path):
+    wins = [np.array([[0, 1], [1, 1], [0, 0], [1, 0], [1, 1], [1, 1]], dtype=bool),
+            np.array([[1, 1], [1, 1], [1, 1], [0, 0], [0, 1], [1, 1]], dtype=bool)]
+    for k, won in enumerate(wins, 1):
+        write_run(tmp_path, "rpmat", "smax_3m", k, np.zeros((6, 2)), successes=won)
+    (row,) = report.summarize(report.find_runs([tmp_path], metric="success"))
+    finals = [w[-5:].mean() for w in wins]  # mean of the last 5 win rates = mean over their episodes
+    assert row.mean == pytest.approx(np.mean(finals)) and row.std == pytest.approx(np.std(finals))
+    assert "final success rate" in report.markdown_table([row], metric="success")
+    write_run(tmp_path, "mat", "smax_3m", 1, np.zeros((6, 2)))
+    with pytest.raises(FileNotFoundError, match="no successes"):
+        report.find_runs([tmp_path / "mat"], metric="success")

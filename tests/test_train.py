@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import gymnasium
 import numpy as np
 import pytest
 import yaml
@@ -228,6 +229,22 @@ def test_parse_values_and_schedules():
     assert policy_kwargs["activation_fn"] is nn.ReLU and "n_envs" not in algo_kwargs
     with pytest.raises(ExperimentError, match="dict"):
         experiment.parse_value("dict(1, 2)")
+
+
+def test_success_info_copies_the_env_metric():
+    class Battle(gymnasium.Env):
+        observation_space = gymnasium.spaces.Discrete(1)
+        action_space = gymnasium.spaces.Discrete(1)
+
+        def reset(self, *, seed=None, options=None):
+            return 0, {}
+
+        def step(self, action):
+            return 0, 0.0, True, False, {"won": 1.0}
+
+    env = experiment.SuccessInfo(Battle())
+    env.reset()
+    assert env.step(0)[-1]["is_success"] == 1.0
 
 
 def test_run_folders_count_up(tmp_path):
