@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch as th
 
+from envs.order_game import expected_rewards
 from sb3_rpmat import experiment, orders, report
 from sb3_rpmat.experiment import ExperimentError
 
@@ -87,8 +88,11 @@ def run(args: argparse.Namespace) -> dict:
         label = {"won": "win rate", "is_success": "success rate"}.get(key, f"mean {key}")
         print(f"{label}: {values.mean():.3f}")
     if run.env == "order_game":
+        game = venv.get_attr("par_env")[0]
+        values = expected_rewards(len(game.possible_agents), game.n_symbols)
         per_step = returns / np.maximum(lengths, 1)
-        print(f"reward per step: {per_step.mean():.3f} (optimum 1; see envs.order_game.expected_rewards)")
+        print(f"reward per step: {per_step.mean():.3f} (order-blind {values['order_blind']:.3f}, "
+              f"fixed order {values['fixed_order']:.3f}, leader first {values['leader_first']:.0f})")
 
     # 4. who acts when
     if args.orders:
