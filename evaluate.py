@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     try:
         return run(args)
-    except ExperimentError as exc:
+    except (ExperimentError, ImportError) as exc:  # ImportError: an optional package (matplotlib, imageio)
         print(f"evaluate.py: error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
 

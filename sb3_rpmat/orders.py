@@ -129,15 +129,15 @@ def collect_order_stats(
 
 def plot_order_stats(stats: OrderStats, path: str | Path, title: str = "") -> Path:
     """Heat-maps of the agent (and role) frequencies per position, saved as a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    try:
+        from matplotlib.figure import Figure  # no pyplot: leaves the user's backend alone
+    except ImportError:
+        raise ImportError("the heat-map needs matplotlib: pip install -e .[plots]") from None
     panels = [("agent", stats.agent_position)]
     if stats.role_position is not None:
         panels.append(("role", stats.role_position))
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.8), squeeze=False)
+    fig = Figure(figsize=(4.2 * len(panels), 3.8))
+    axes = fig.subplots(1, len(panels), squeeze=False)
     for ax, (name, counts) in zip(axes[0], panels):
         freq = stats.frequencies(counts)
         image = ax.imshow(freq, vmin=0, vmax=1, cmap="viridis", aspect="auto")
@@ -153,5 +153,4 @@ def plot_order_stats(stats: OrderStats, path: str | Path, title: str = "") -> Pa
     fig.suptitle(" - ".join(t for t in (title, subtitle) if t))
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return Path(path)

@@ -176,13 +176,13 @@ def markdown_table(rows: Sequence[Row], last: int = LAST_N, metric: str = "retur
 def plot_curves(runs: Sequence[Run], path: str | Path, n_boot: int = 1000, seed: int = 0,
                 metric: str = "return") -> Path:
     """Learning curves: mean over runs and a bootstrap 95% band, one panel per env."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    try:
+        from matplotlib.figure import Figure  # no pyplot: leaves the user's backend alone
+    except ImportError:
+        raise ImportError("the learning curves need matplotlib: pip install -e .[plots]") from None
     env_names = sorted({r.env for r in runs})
-    fig, axes = plt.subplots(1, len(env_names), figsize=(5.5 * len(env_names), 4), squeeze=False)
+    fig = Figure(figsize=(5.5 * len(env_names), 4))
+    axes = fig.subplots(1, len(env_names), squeeze=False)
     rng = np.random.default_rng(seed)
     for ax, env in zip(axes[0], env_names):
         for algo in sorted({r.algo for r in runs if r.env == env}):
@@ -200,7 +200,6 @@ def plot_curves(runs: Sequence[Run], path: str | Path, n_boot: int = 1000, seed:
         ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return Path(path)
 
 
