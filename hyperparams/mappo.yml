@@ -38,15 +38,17 @@ spread:
 
 # one-shot game per step: discount 0 (see transformer.yml); the entropy is summed over agents
 order_game:
-  n_timesteps: 5.0e5
-  n_envs: 32
+  n_timesteps: 2.0e5
+  n_envs: 16
   normalize: false
-  eval_freq: 20000
+  eval_freq: 10000
   eval_episodes: 32
   save_freq: 100000
-  learning_rate: 5.0e-4
-  n_steps: 64
-  batch_size: 512
+  learning_rate: 3.0e-4
+  n_steps: 32
+  batch_size: 128
+  n_epochs: 10
+  clip_range: 0.2
   ent_coef: 0.01
   gamma: 0.0
   gae_lambda: 0.0

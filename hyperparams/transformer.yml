@@ -53,19 +53,20 @@ spread:
   ent_coef: 0.01
 
 # The order game is a one-shot game per step: discount 0, so every step is its own bandit
-# problem (REFERENCES.md: summed returns stalled at the order-blind value). 32 envs x 64 steps
-# = 2048 games per update, as the prototype's 256 x 8. Plackett-Luce logits = 5 x scores
-# (with the paper's scale 1 the order stayed uniform for 1M steps).
+# problem (REFERENCES.md: summed returns stalled at the order-blind value). 16 envs x 32 steps
+# = 512 games per update in minibatches of 128, lr 3e-4: measured here with n=2 (see README);
+# lr 1e-3 learned as fast but collapsed after convergence. Plackett-Luce logits = 5 x scores.
 order_game:
-  n_timesteps: 5.0e5
-  n_envs: 32
+  n_timesteps: 2.0e5
+  n_envs: 16
   normalize: false
-  eval_freq: 20000
+  eval_freq: 10000
   eval_episodes: 32
   save_freq: 100000
-  learning_rate: 5.0e-4
-  n_steps: 64
-  batch_size: 512
+  learning_rate: 3.0e-4
+  n_steps: 32
+  batch_size: 128
+  n_epochs: 10
   clip_range: 0.2
   ent_coef: 0.01
   gamma: 0.0
