@@ -3,6 +3,7 @@
     python evaluate.py logs/rpmat/ant8x1_1                      # 32 deterministic episodes of the final model
     python evaluate.py logs/rpmat/ant8x1_1 --best --stochastic -n 10
     python evaluate.py logs/rpmat/order_game_1 --orders         # who acts first; leader-first rate
+    python evaluate.py logs/rpmat/order_game_1 --credit         # RGCA scores vs marginal contributions (Fig. 4)
     python evaluate.py logs/rpmat/ant8x1_1 --video ant.mp4      # headless: MUJOCO_GL=egl (the default on Linux)
     python evaluate.py some.zip --env order_game --env-kwargs n_agents:2
     python evaluate.py --report logs/rpmat logs/mat logs/mappo --out report/
@@ -21,7 +22,7 @@ import numpy as np
 import torch as th
 
 from envs.order_game import expected_rewards
-from sb3_rpmat import experiment, orders, report
+from sb3_rpmat import credit, experiment, orders, report
 from sb3_rpmat.experiment import ExperimentError
 
 
@@ -45,6 +46,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     arg("--device", default="cpu", help="torch device")
     arg("--orders", action="store_true", help="order / role statistics: a table and a heat-map PNG")
     arg("--orders-png", default=None, help="where to write the heat-map (default: <run folder>/orders.png)")
+    arg("--credit", action="store_true",
+        help="credit study: priority scores vs marginal contributions by role; a table, a PNG and a JSON")
+    arg("--credit-out", default=None, metavar="DIR",
+        help="where to write credit.png, credit.json, credit.npz (default: the run folder)")
     arg("--video", default=None, metavar="OUT",
         help="render one episode to OUT (.mp4 needs imageio-ffmpeg; .gif uses Pillow)")
     arg("--video-length", type=int, default=1000, help="at most this many frames")
@@ -105,9 +110,21 @@ def run(args: argparse.Namespace) -> dict:
         print(stats.markdown())
         print(f"heat-map: {png}")
         result["orders"] = stats
+
+    # 5. do the priority scores track the agents' marginal contributions (paper Sec. IV-C)
+    if args.credit:
+        try:
+            study = credit.run_credit_study(run.model, venv, args.n_episodes, args.deterministic, seed=args.seed)
+        except ValueError as exc:
+            raise ExperimentError(f"--credit: {exc}") from None
+        out = Path(args.credit_out) if args.credit_out else run.checkpoint.parent
+        files = credit.save_credit_study(study, out, title=f"{run.algo or ''} {run.env}".strip())
+        print(study.markdown())
+        print("credit study: " + ", ".join(str(p) for p in files.values()))
+        result["credit"] = study
     venv.close()
 
-    # 5. a video of one episode
+    # 6. a video of one episode
     if args.video:
         frames = experiment.record_video(run, Path(args.video), args.video_length, args.deterministic, args.seed)
         print(f"video: {args.video} ({frames} frames)")

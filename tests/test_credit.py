@@ -1,0 +1,186 @@
+"""Credit-assignment study (paper Sec. IV-C, Fig. 4): contributions, rank statistics, the --credit CLI."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch as th
+from scipy.stats import spearmanr
+
+from sb3_rpmat import credit, experiment
+from sb3_rpmat.presets import make_model
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+import evaluate  # noqa: E402
+import train  # noqa: E402
+
+GAME = {"n_agents": 3, "n_symbols": 4, "episode_length": 4}
+LEARNED_ORDER = ["rpmat", "pmat", "rpmat_fix", "rpmat_random"]
+
+
+def _game(n_envs: int = 2, seed: int = 1):
+    return experiment.make_env("order_game", GAME, n_envs=n_envs, seed=seed)
+
+
+# ------------------------------------------------------------------ a known answer: one agent matters
+def test_only_agent_zero_matters(monkeypatch):
+    venv = _game()
+    model = make_model("rpmat", venv, n_steps=8, batch_size=8)
+    k = GAME["n_symbols"]
+    weights = th.tensor([1.0, -2.0, 3.0, 0.5, 4.0])  # over agent 0's symbol one-hot and leader flag
+
+    def agent_zero_value(obs):  # every agent's value reads agent 0's local features only
+        v = obs["obs"][:, 0, : k + 1] @ weights  # (B,)
+        return v[:, None].expand(-1, obs["obs"].shape[1])
+
+    monkeypatch.setattr(model.policy, "agent_values", agent_zero_value)
+    study = credit.run_credit_study(model, venv, n_episodes=6, n_boot=200)
+    c = study.contributions
+    assert c.shape == (study.summary["n_steps"], 3) and study.n_episodes >= 6
+    assert np.all(c[:, 0] > 1e-3) and c[:, 0].mean() > 0.5
+    np.testing.assert_allclose(c[:, 1:], 0.0, atol=1e-6)  # the others, held fixed, change nothing
+    # leader bookkeeping: the leaders recorded are the agents whose flag is set in the recorded observation
+    # (reveal="always"), and agent 0 is the top contributor at every step, so the leader is top iff it is 0
+    leader = study.summary["leader"]
+    assert leader["steps"] == study.summary["n_steps"]
+    assert leader["leader_top_contribution_rate"] == pytest.approx(np.mean(study.leaders == 0))
+    assert leader["chance"] == pytest.approx(1 / 3)
+    # same env seed, same noise seed: the study is reproducible
+    again = credit.run_credit_study(model, _game(), n_episodes=6, n_boot=200)
+    np.testing.assert_array_equal(again.contributions, c)
+
+
+def test_recorded_leaders_match_the_observations():
+    venv = _game(n_envs=3, seed=4)
+    model = make_model("rpmat", venv, n_steps=8, batch_size=8)
+    rollout = credit.Rollout(model, venv, n_episodes=5)
+    k = GAME["n_symbols"]
+    steps = 0
+    for obs, out, leaders in rollout:
+        np.testing.assert_array_equal(leaders, obs["obs"][:, :, k].argmax(-1))  # the flag column
+        assert out.scores.shape == (3, 3)
+        steps += 1
+    assert rollout.episodes >= 5 and steps == 4 * (-(-5 // 3))  # every env ends its episodes together
+
+
+def test_id_columns_are_kept_and_dead_agents_are_nan():
+    rng = np.random.default_rng(0)
+    n, local = 3, 4
+    ids = np.broadcast_to(np.eye(n, dtype=np.float32), (20, n, n))
+    obs = {"obs": np.concatenate([rng.normal(size=(20, n, local)).astype(np.float32), ids], -1),
+           "alive": np.ones((20, n), dtype=np.float32)}
+    obs["alive"][5:, 2] = 0.0
+
+    def id_value(o):  # reads only the one-hot ids: noise on the local features must change nothing
+        return o["obs"][:, :, -n:] @ th.tensor([1.0, 2.0, 3.0])
+
+    c = credit.marginal_contributions(id_value, obs, n_draws=4)
+    assert np.isnan(c[5:, 2]).all() and not np.isnan(c[:5]).any()
+    np.testing.assert_allclose(np.nan_to_num(c), 0.0, atol=1e-6)
+
+    def own_first_feature(o):
+        return o["obs"][:, :, 0]
+
+    c = credit.marginal_contributions(own_first_feature, obs, n_draws=4)
+    assert np.all(c[:5] > 0) and np.all(c[5:, :2] > 0)
+
+
+# ----------------------------------------------------------------------------- rank statistics
+def test_spearman_is_plus_one_when_monotone_and_minus_one_when_reversed():
+    rng = np.random.default_rng(1)
+    contributions = rng.random((60, 4))
+    contributions[7, 3] = np.nan  # a dead agent is left out
+    for scores, sign in ((np.exp(contributions), 1.0), (1.0 / (1.0 + contributions**3), -1.0)):
+        rho, low, high = credit.spearman_with_ci(scores, contributions, n_boot=200)
+        assert rho == pytest.approx(sign) and low == pytest.approx(sign) and high == pytest.approx(sign)
+    summary = credit.summarize(np.exp(contributions), contributions, np.zeros((60, 4), int), n_boot=50)
+    assert summary["spearman"] == pytest.approx(1.0) and summary["n_agent_steps"] == 239
+
+
+def test_bootstrap_ci_contains_the_estimate_and_shrinks_with_more_steps():
+    rng = np.random.default_rng(2)
+    widths = []
+    for n_steps in (40, 1000):
+        contributions = rng.random((n_steps, 4))
+        scores = contributions + rng.normal(0.0, 0.3, contributions.shape)
+        rho, low, high = credit.spearman_with_ci(scores, contributions, n_boot=500, seed=3)
+        assert rho == pytest.approx(spearmanr(scores.ravel(), contributions.ravel()).statistic)
+        assert low < rho < high
+        widths.append(high - low)
+    assert widths[1] < widths[0] / 2  # about 1/sqrt(25) = 1/5 in theory
+
+
+def test_per_role_means_are_min_max_normalised():
+    rng = np.random.default_rng(3)
+    groups = rng.integers(3, size=(80, 2))
+    scores = rng.random((80, 2)) + groups  # role 2 scores highest and contributes most
+    contributions = 0.1 * (rng.random((80, 2)) + 2 * groups)
+    summary = credit.summarize(scores, contributions, groups, n_boot=50)
+    norm = (contributions - contributions.min()) / (contributions.max() - contributions.min())
+    rows = {row["group"]: row for row in summary["groups"]}
+    assert sorted(rows) == [0, 1, 2] and sum(row["count"] for row in rows.values()) == 160
+    for g, row in rows.items():
+        assert row["contribution_norm_mean"] == pytest.approx(norm[groups == g].mean())
+        assert 0.0 <= row["score_norm_mean"] <= 1.0
+    assert summary["group_spearman"] == pytest.approx(1.0)
+    assert summary["leader"] is None
+
+
+@pytest.mark.parametrize("algo", LEARNED_ORDER)
+def test_every_learned_order_preset(algo, tmp_path):
+    venv = _game()
+    model = make_model(algo, venv, n_steps=8, batch_size=8)
+    study = credit.run_credit_study(model, venv, n_episodes=2, deterministic=False, n_draws=2, n_boot=50)
+    assert np.all((study.scores > 0) & (study.scores < 1)) and np.all(study.contributions >= 0)
+    assert study.group_by == ("agent" if algo == "pmat" else "role")
+    if algo == "rpmat_fix":  # the role vectors are the agent ids
+        np.testing.assert_array_equal(study.groups, np.broadcast_to(np.arange(3), study.groups.shape))
+    paths = credit.save_credit_study(study, tmp_path, title=algo)
+    assert paths["png"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("algo", ["mat", "mat_random"])
+def test_presets_without_scores_are_refused(algo):
+    venv = _game()
+    with pytest.raises(ValueError, match="no priority scores"):
+        credit.run_credit_study(make_model(algo, venv, n_steps=8, batch_size=8), venv, n_episodes=1)
+
+
+# ------------------------------------------------------------------------------------------ CLI
+def _train(algo: str, folder: Path) -> Path:
+    argv = ["--algo", algo, "--env", "order_game", "--env-kwargs", "n_agents:2", "episode_length:4", "-n", "256",
+            "--hyperparams", "n_envs:2", "n_steps:32", "batch_size:32", "n_epochs:1", "--eval-freq", "128",
+            "--eval-episodes", "2", "--no-progress", "--verbose", "0", "--seed", "0", "-f", str(folder)]
+    return train.main(argv)["run_dir"]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> dict[str, Path]:
+    folder = tmp_path_factory.mktemp("logs")
+    return {algo: _train(algo, folder) for algo in ("rpmat", "mappo")}
+
+
+def test_cli_credit_writes_table_png_and_json(runs, tmp_path, capsys):
+    result = evaluate.main([str(runs["rpmat"]), "-n", "4", "--credit", "--credit-out", str(tmp_path)])
+    study = result["credit"]
+    out = capsys.readouterr().out
+    assert "Spearman(score, contribution)" in out and "| role " in out and "leader contribution" in out
+    saved = json.loads((tmp_path / "credit.json").read_text(), parse_constant=lambda c: pytest.fail(c))
+    assert saved["spearman"] == pytest.approx(study.summary["spearman"]) and len(saved["ci"]) == 2
+    assert saved["n_steps"] == 16 and saved["leader"]["steps"] == 16  # 4 episodes of 4 steps, n_envs=1
+    assert (tmp_path / "credit.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with np.load(tmp_path / "credit.npz") as raw:
+        np.testing.assert_array_equal(raw["contributions"], study.contributions)
+
+
+def test_cli_credit_on_mappo_is_one_line_and_nonzero(runs, capsys):
+    with pytest.raises(SystemExit) as exc:
+        evaluate.main([str(runs["mappo"]), "-n", "1", "--credit"])
+    assert exc.value.code != 0
+    err = capsys.readouterr().err.strip()
+    assert "--credit:" in err and "no priority scores" in err and len(err.splitlines()) == 1, err
