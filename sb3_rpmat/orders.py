@@ -152,5 +152,6 @@ def plot_order_stats(stats: OrderStats, path: str | Path, title: str = "") -> Pa
     subtitle = "" if stats.leader_first_rate is None else f"leader first {stats.leader_first_rate:.2f}"
     fig.suptitle(" - ".join(t for t in (title, subtitle) if t))
     fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     return Path(path)
