@@ -36,8 +36,12 @@ type: install
 
 check: lint type test
 
-bench: install  ## speed benchmarks: print tables, write benchmarks/results/*.json
+bench: install  ## speed benchmarks (~4 min): print tables, write benchmarks/results/*.json; BENCH_ARGS="--quick" or "--device cuda"
 	$(BIN)/python benchmarks/env_throughput.py
+	$(BIN)/python benchmarks/generation.py $(BENCH_ARGS)
+	$(BIN)/python benchmarks/training.py $(BENCH_ARGS)
+	$(BIN)/python benchmarks/rollout.py $(BENCH_ARGS)
+	$(BIN)/python benchmarks/memory.py $(BENCH_ARGS)
 
 train: install  ## the main job: RPMAT on MA-MuJoCo Ant 8x1 with the default settings
 	$(BIN)/python train.py --env ant8x1

@@ -1,0 +1,205 @@
+"""Training throughput: ``RPMAT.learn`` vs MAPPO (plain SB3 PPO + MAPPOPolicy) on ant8x1, and the split.
+
+Both algorithms run with the same ``n_steps``, ``n_envs`` (``DummyVecEnv``, one process, so the
+comparison is about the learner), ``batch_size`` and ``n_epochs``. Each round calls ``learn``
+for one rollout of every algorithm in turn (the order rotates); ``env-steps/s`` is the
+rollout's env steps over the wall time of that ``learn`` call, the ratio is the median over
+rounds of RPMAT's rate over MAPPO's. The loop is split by wrapping, on each model,
+``collect_rollouts`` and ``train`` and, inside the rollout, ``env.step`` and the policy's
+forward (``act`` for RPMAT, ``forward`` for PPO). One minibatch update is then timed in
+isolation (loss forward, backward, clip + optimizer step) on the last rollout, and RPMAT's
+networks one by one (forward + backward), which shows where its update time goes.
+
+    python benchmarks/training.py            # 8 envs x 100 steps, batch 100, 10 epochs; ~1-2 min
+    python benchmarks/training.py --quick    # 1 epoch, 2 rounds
+
+Writes ``benchmarks/results/training.json``. Target (issue 5): RPMAT >= 0.5x MAPPO's env-steps/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch as th
+from common import check, interleaved, median_ratio, parser, print_table, setup, write_json
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+import envs
+from sb3_rpmat import make_model
+
+
+def timed(fn: Callable, store: dict[str, float], key: str) -> Callable:
+    """``fn`` that adds its wall time to ``store[key]``."""
+
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        start = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            store[key] += time.perf_counter() - start
+
+    return wrapper
+
+
+def build(algo: str, args: argparse.Namespace, device: th.device):
+    venv = DummyVecEnv([lambda: envs.make_env(args.env)] * args.n_envs)
+    model = make_model(algo, venv, seed=args.seed, device=device, n_steps=args.n_steps,
+                       batch_size=args.batch_size, n_epochs=args.n_epochs)
+    split: dict[str, float] = defaultdict(float)
+    model.collect_rollouts = timed(model.collect_rollouts, split, "rollout")
+    model.train = timed(model.train, split, "update")
+    model.env.step = timed(model.env.step, split, "rollout: env.step")
+    policy = model.policy
+    if hasattr(policy, "act"):  # RPMATPolicy: RPMAT.collect_rollouts calls act
+        policy.act = timed(policy.act, split, "rollout: policy")
+    else:  # SB3's collect_rollouts calls policy(obs) -> forward
+        policy.forward = timed(policy.forward, split, "rollout: policy")
+    return model, split
+
+
+def minibatch_update(model) -> dict[str, Callable[[], None]]:
+    """Callables timing one minibatch of ``model``'s update on its last rollout."""
+    batch = next(model.rollout_buffer.get(model.batch_size))
+    policy = model.policy
+    policy.set_training_mode(True)
+    if hasattr(model, "compute_losses"):  # RPMAT
+
+        def loss() -> th.Tensor:
+            return model.compute_losses(batch, 0.2, None, 0.2)["loss"]
+    else:  # PPO's loss on the same kind of batch (ratio, clipped surrogate, value, entropy)
+
+        def loss() -> th.Tensor:
+            values, log_prob, entropy = policy.evaluate_actions(batch.observations, batch.actions)
+            ratio = th.exp(log_prob - batch.old_log_prob)
+            adv = batch.advantages
+            surrogate = th.min(ratio * adv, ratio.clamp(0.8, 1.2) * adv).mean()
+            return -surrogate + 0.5 * (batch.returns - values.flatten()).pow(2).mean() - 0.0 * entropy.mean()
+
+    def forward() -> None:
+        with th.no_grad():
+            loss()
+
+    def step() -> None:
+        policy.optimizer.zero_grad()
+        loss().backward()
+        th.nn.utils.clip_grad_norm_(policy.parameters(), model.max_grad_norm)
+        policy.optimizer.step()
+
+    return {"forward": forward, "forward+backward+step": step}
+
+
+def rpmat_minibatch_parts(model) -> dict[str, Callable[[], None]]:
+    """Forward + backward of each network of RPMAT's policy on one minibatch, inputs detached.
+
+    Shows where RPMAT's update time goes; the pieces leave out the losses and Adam.
+    """
+    batch = next(model.rollout_buffer.get(model.batch_size))
+    policy = model.policy
+    policy.set_training_mode(True)
+    obs = batch.observations
+    with th.no_grad():
+        o_hat, _ = policy.encoder(obs["obs"])
+        role = policy.role_encoder(batch.history, batch.history_length)
+        g = policy.role_encoder.assign(role.logits, batch.role_noise)
+    o_hat = o_hat.requires_grad_()
+
+    def backward(fn: Callable[[], th.Tensor]) -> Callable[[], None]:
+        def run() -> None:
+            policy.zero_grad()
+            fn().sum().backward()
+
+        return run
+
+    return {
+        "encoder": backward(lambda: policy.encoder(obs["obs"])[0]),
+        "role encoder (GRU over the window)": backward(
+            lambda: policy.role_encoder(batch.history, batch.history_length).logits),
+        "RGCA": backward(lambda: policy.scorer(g, o_hat)),
+        "decoder (teacher-forced)": backward(
+            lambda: policy.decoder.evaluate(o_hat, batch.orders, batch.actions, obs["action_mask"])[0]),
+    }
+
+
+def main(args: argparse.Namespace) -> dict[str, Any]:
+    device = setup(args)
+    if args.quick:
+        args.rounds, args.n_epochs = 2, 1
+    models = {algo: build(algo, args, device) for algo in args.algos}
+    rollout = args.n_steps * args.n_envs
+    for model, _ in models.values():  # warm-up rollout + update, not timed
+        model.learn(rollout)
+    for _, split in models.values():
+        split.clear()
+    walls: dict[str, list[float]] = {algo: [] for algo in models}
+    for r in range(args.rounds):
+        names = list(models)
+        shift = r % len(names)
+        for algo in names[shift:] + names[:shift]:
+            model, _ = models[algo]
+            start = time.perf_counter()
+            model.learn(rollout, reset_num_timesteps=False)
+            walls[algo].append(time.perf_counter() - start)
+
+    base = args.algos[-1] if "mappo" not in models else "mappo"
+    rows, splits = [], {}
+    for algo, (model, split) in models.items():
+        wall = np.asarray(walls[algo])
+        total = float(wall.sum())
+        shares = {k: v / total for k, v in sorted(split.items())}
+        splits[algo] = {"seconds": dict(split), "share_of_learn": shares}
+        rows.append({
+            "algorithm": algo, "n_agents": model.policy.n_agents if hasattr(model.policy, "n_agents") else None,
+            "batch": args.batch_size, "ms/call": float(np.median(wall)) * 1e3,
+            "env-steps/s": rollout / float(np.median(wall)),
+            "ratio": median_ratio(rollout / wall, rollout / np.asarray(walls[base])),
+            "rollout %": 100 * shares.get("rollout", 0.0), "update %": 100 * shares.get("update", 0.0),
+            "policy %": 100 * shares.get("rollout: policy", 0.0), "env %": 100 * shares.get("rollout: env.step", 0.0),
+        })
+
+    minibatch = {}
+    for algo, (model, _) in models.items():
+        t = interleaved(minibatch_update(model), 3 if args.quick else 10, calls=2)
+        minibatch[algo] = {k: float(np.median(v)) * 1e3 for k, v in t.items()}
+
+    parts = {}
+    if "rpmat" in models:
+        t = interleaved(rpmat_minibatch_parts(models["rpmat"][0]), 3 if args.quick else 10, calls=2)
+        parts = {k: float(np.median(v)) * 1e3 for k, v in t.items()}
+
+    print(f"learn() per rollout of {rollout} env steps ({args.n_envs} envs x {args.n_steps} steps, batch "
+          f"{args.batch_size}, {args.n_epochs} epochs), {device}, {th.get_num_threads()} thread(s), median of "
+          f"{args.rounds} interleaved rounds; ms/call = one learn() call, ratio = env-steps/s / {base}'s")
+    print_table(rows, extra=("rollout %", "update %", "policy %", "env %"))
+    for algo, d in minibatch.items():
+        print(f"  one minibatch of {args.batch_size} ({algo}): " + ", ".join(f"{k} {v:.2f} ms" for k, v in d.items()))
+    if parts:
+        print("  RPMAT minibatch, forward+backward per network (ms): "
+              + ", ".join(f"{k} {v:.2f}" for k, v in parts.items()))
+    targets = []
+    if "rpmat" in models and base == "mappo":
+        targets.append(check("rpmat env-steps/s / mappo env-steps/s",
+                             median_ratio(rollout / np.asarray(walls["rpmat"]), rollout / np.asarray(walls["mappo"])),
+                             0.5, at_least=True))
+    payload = {"args": vars(args), "rows": rows, "split": splits, "minibatch_ms": minibatch,
+               "rpmat_minibatch_forward_backward_ms": parts,
+               "learn_seconds": walls, "targets": targets}
+    write_json("training", args, payload)
+    return payload
+
+
+if __name__ == "__main__":
+    p = parser(__doc__.splitlines()[0])
+    p.add_argument("--env", default="ant8x1", help="registered env (envs.list_envs())")
+    p.add_argument("--algos", nargs="+", default=["rpmat", "mat", "mappo"], help="presets; the ratio is against mappo")
+    p.add_argument("--n-envs", type=int, default=8, help="DummyVecEnv size")
+    p.add_argument("--n-steps", type=int, default=100, help="rollout steps per env")
+    p.add_argument("--batch-size", type=int, default=100, help="minibatch size (MAT's MuJoCo setting: 100)")
+    p.add_argument("--n-epochs", type=int, default=10, help="epochs per update (MAT's MuJoCo setting: 10)")
+    p.add_argument("--rounds", type=int, default=3, help="interleaved learn() rounds")
+    p.add_argument("--seed", type=int, default=0, help="seed of the models")
+    main(p.parse_args())
