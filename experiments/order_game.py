@@ -66,6 +66,7 @@ def main() -> None:
     p.add_argument("--score-scale", type=float, default=1.0)
     p.add_argument("--order-ent-coef", type=float, default=0.0)
     p.add_argument("--no-adv-norm", action="store_true")
+    p.add_argument("--value-norm", action="store_true")
     p.add_argument("--clip", type=float, default=0.2)
     p.add_argument("--eval-every", type=int, default=0)
     p.add_argument("--out", default="")
@@ -77,7 +78,7 @@ def main() -> None:
     extra = {}
     policy_kwargs = {}
     if args.algo not in ("mappo", "ippo"):
-        extra = dict(rank_coef=args.rank_coef, order_ent_coef=args.order_ent_coef)
+        extra = dict(rank_coef=args.rank_coef, order_ent_coef=args.order_ent_coef, normalize_values=args.value_norm)
         policy_kwargs = dict(score_scale=args.score_scale, history_len=args.episode_length)
     model = make_model(args.algo, venv, policy_kwargs=policy_kwargs, seed=args.seed, n_steps=args.n_steps,
                        batch_size=args.batch_size, n_epochs=args.n_epochs, learning_rate=args.lr,

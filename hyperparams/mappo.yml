@@ -52,6 +52,7 @@ order_game:
   ent_coef: 0.01
   gamma: 0.0
   gae_lambda: 0.0
+  normalize_advantage: false  # see the note above
 
 grf_3v1: &discrete_long
   n_timesteps: 5.0e6

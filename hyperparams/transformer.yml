@@ -54,8 +54,11 @@ spread:
 
 # The order game is a one-shot game per step: discount 0, so every step is its own bandit
 # problem (REFERENCES.md: summed returns stalled at the order-blind value). 16 envs x 32 steps
-# = 512 games per update in minibatches of 128, lr 3e-4: measured here with n=2 (see README);
-# lr 1e-3 learned as fast but collapsed after convergence. Plackett-Luce logits = 5 x scores.
+# = 512 games per update in minibatches of 128, lr 3e-4: measured here with n=2 (see README).
+# Once the team is always right every advantage is ~0, and normalising advantages (and value
+# targets, whose variance then shrinks) blew float noise up to unit scale: runs that had reached
+# reward 1 collapsed to ~0.5 within a few updates. Without both normalisations they stayed at 1.
+# Plackett-Luce logits = 5 x scores.
 order_game:
   n_timesteps: 2.0e5
   n_envs: 16
@@ -71,6 +74,8 @@ order_game:
   ent_coef: 0.01
   gamma: 0.0
   gae_lambda: 0.0
+  normalize_advantage: false  # see the note above
+  normalize_values: false     # rewards already in [0, 1]
   policy_kwargs: {score_scale: 5.0}
 
 # Google Research Football academy and SMAX: MAT's SMAC/GRF settings (lr 5e-4, clip 0.05,

@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# The runs behind the README's results section (issue 6), with the budgets this 2-core
+# machine allowed. Run folders land in ${LOGS:-logs/paper}/<algo>/<env>_<k>/; the report and
+# order statistics are built at the end. Usage: bash experiments/paper_runs.sh [order|spread|ant|report]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PY:-.venv/bin/python}
+LOGS=${LOGS:-logs/paper}
+SEEDS=${SEEDS:-"0 1 2"}
+PRESETS="rpmat pmat mat mat_random rpmat_fix rpmat_random mappo"
+
+order() {  # order game, n=2, k=4, T=4, both reveal modes, 40k env steps per run
+    for reveal in first always; do
+        for seed in $SEEDS; do
+            for algo in $PRESETS; do
+                "$PY" train.py --algo "$algo" --env order_game -n 40000 --seed "$seed" --no-progress \
+                    -f "$LOGS/order_$reveal" --eval-freq 5000 --eval-episodes 32 --save-freq 0 \
+                    --env-kwargs n_agents:2 n_symbols:4 episode_length:4 reveal:"$reveal" > /dev/null
+            done
+        done
+    done
+}
+
+spread() {  # MPE simple_spread, 100k env steps per run
+    for seed in $SEEDS; do
+        for algo in rpmat mat pmat mappo; do
+            "$PY" train.py --algo "$algo" --env spread -n 100000 --seed "$seed" --no-progress \
+                -f "$LOGS/spread" --eval-freq 10000 --eval-episodes 16 --save-freq 0 > /dev/null
+        done
+    done
+}
+
+ant() {  # MA-MuJoCo Ant 8x1: ${ANT_STEPS:-100000} env steps per run
+    for seed in $SEEDS; do
+        for algo in rpmat mat pmat mappo; do
+            "$PY" train.py --algo "$algo" --env ant8x1 -n "${ANT_STEPS:-100000}" --seed "$seed" --no-progress \
+                -f "$LOGS/ant" --eval-freq 20000 --eval-episodes 3 --save-freq 0 > /dev/null
+        done
+    done
+}
+
+report() {
+    for group in order_first order_always spread ant; do
+        [ -d "$LOGS/$group" ] || continue
+        "$PY" evaluate.py --report "$LOGS/$group"/* --out "results/$group"
+    done
+}
+
+"${1:-order}"

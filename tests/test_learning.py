@@ -1,0 +1,81 @@
+"""Slow learning checks on the order game (``make slow``; CI runs them).
+
+``reveal="first"``: only the first step shows who leads, so after it the encoder cannot tell the
+leader; a policy must remember the flag (RPMAT's role encoder) *and* order the agents by it.
+``reveal="always"``: every MAT-style policy can read the leader's symbol through the encoder,
+while MAPPO's decentralized actor cannot do better than order-blind play.
+
+Setting: 2 agents, 4 symbols, 4-step episodes, discount 0, seed 0; evaluation is greedy over 96
+episodes. The numbers each test measured are printed (``pytest -s``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+from conftest import TRANSFORMER_PRESETS
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+import envs
+from envs.order_game import expected_rewards
+from sb3_rpmat import get_spec, make_model
+from sb3_rpmat.orders import collect_order_stats
+
+pytestmark = pytest.mark.slow
+
+GAME = dict(n_agents=2, n_symbols=4, episode_length=4)
+HYPER = dict(n_steps=32, batch_size=128, n_epochs=10, learning_rate=3e-4, gamma=0.0, gae_lambda=0.0, ent_coef=0.01,
+             normalize_advantage=False)  # as hyperparams/*.yml's order_game sections
+TRANSFORMER_KW = dict(score_scale=5.0, history_len=GAME["episode_length"])
+TRANSFORMER_HYPER = dict(normalize_values=False)
+ORDER_BLIND = expected_rewards(GAME["n_agents"], GAME["n_symbols"])["order_blind"]  # 0.625
+T = GAME["episode_length"]
+#: a memoryless MAT-style policy in reveal="first": everything right at step 0, order-blind after
+MEMORYLESS_FIRST = (1.0 + (T - 1) * ORDER_BLIND) / T  # 0.72
+
+
+@dataclass
+class Score:
+    reward: float  # mean reward per step, greedy
+    leader_first: float | None  # share of steps whose first actor is the leader
+
+
+def train_and_score(algo: str, reveal: str, steps: int, seed: int = 0) -> Score:
+    game = {**GAME, "reveal": reveal}
+    venv = DummyVecEnv([lambda: envs.make_env("order_game", **game)] * 16)
+    transformer = get_spec(algo).algo.endswith(":RPMAT")
+    model = make_model(algo, venv, seed=seed, policy_kwargs=TRANSFORMER_KW if transformer else None,
+                       **HYPER, **(TRANSFORMER_HYPER if transformer else {}))
+    model.learn(steps)
+    eval_env = DummyVecEnv([lambda: envs.make_env("order_game", **game)] * 8)
+    eval_env.seed(1000 + seed)
+    returns, _ = evaluate_policy(model, eval_env, n_eval_episodes=96, deterministic=True, return_episode_rewards=True)
+    leader_first = collect_order_stats(model, eval_env, 64).leader_first_rate if transformer else None
+    score = Score(float(np.mean(returns)) / T, leader_first)
+    print(f"\n{algo} reveal={reveal} steps={steps} seed={seed}: {score}")
+    return score
+
+
+def test_reveal_first_needs_role_history_and_a_learned_order():
+    rpmat = train_and_score("rpmat", "first", 60_000)
+    pmat = train_and_score("pmat", "first", 60_000)
+    mat = train_and_score("mat", "first", 60_000)
+    assert rpmat.leader_first is not None and rpmat.leader_first >= 0.6  # leader first in most greedy orders
+    assert rpmat.reward >= MEMORYLESS_FIRST + 0.1
+    assert rpmat.reward >= max(pmat.reward, mat.reward) + 0.08
+    # without a history, no order can do much better than memoryless play
+    assert max(pmat.reward, mat.reward) <= MEMORYLESS_FIRST + 0.06
+
+
+@pytest.mark.parametrize("preset", TRANSFORMER_PRESETS)
+def test_reveal_always_every_mat_style_preset_beats_order_blind(preset):
+    score = train_and_score(preset, "always", 40_000)
+    assert score.reward >= ORDER_BLIND + 0.15
+
+
+def test_reveal_always_mappo_cannot_beat_order_blind():
+    score = train_and_score("mappo", "always", 40_000)
+    assert score.reward <= ORDER_BLIND + 0.05  # a decentralized actor has no way to the target
