@@ -52,7 +52,7 @@ order_game:
   ent_coef: 0.01
   gamma: 0.0
   gae_lambda: 0.0
-  normalize_advantage: false  # see the note above
+  normalize_advantage: false  # see the order_game note in transformer.yml
 
 grf_3v1: &discrete_long
   n_timesteps: 5.0e6
