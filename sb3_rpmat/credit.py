@@ -35,17 +35,17 @@ What is reported (:meth:`CreditStudy.markdown`, :func:`plot_credit`):
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch as th
-from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.utils import obs_as_tensor
 from stable_baselines3.common.vec_env import VecEnv
+
+from sb3_rpmat.common.rollout import Rollout
 
 TensorDict = dict[str, th.Tensor]
 ValueFn = Callable[[TensorDict], th.Tensor]
@@ -57,55 +57,6 @@ NORMALISATION = "min-max over all live agent-steps of the study: (x - min) / (ma
 
 
 # ------------------------------------------------------------------------------ recording
-def _leaders(infos: list[dict]) -> list[int]:
-    return [-1 if info.get("leader") is None else int(info["leader"]) for info in infos]
-
-
-class Rollout:
-    """Evaluation steps of a transformer policy: iterate to step ``venv`` until ``n_episodes`` episodes ended.
-
-    The role encoder's window is threaded as in ``RPMATPolicy.predict`` and
-    :func:`sb3_rpmat.orders.collect_order_stats`. Each item, taken before the env step, is
-    ``(obs, act_output, leaders)``: the numpy observation the policy saw, its
-    :class:`~sb3_rpmat.policies.ActOutput`, and each env's ``info["leader"]`` for that
-    observation (``-1`` when the env has none). ``episodes`` counts the episodes that ended.
-
-    :raises ValueError: the policy does not act through ``act`` (MAPPO / IPPO)
-    """
-
-    def __init__(self, model: BaseAlgorithm, venv: VecEnv, n_episodes: int, deterministic: bool = True) -> None:
-        policy: Any = model.policy
-        if not hasattr(policy, "act") or not hasattr(policy, "advance_history"):
-            raise ValueError(f"{type(policy).__name__} has no priority scores (it acts for all agents at once)")
-        self.model, self.policy, self.venv = model, policy, venv
-        self.n_episodes, self.deterministic = n_episodes, deterministic
-        self.episodes = 0
-
-    def __iter__(self) -> Iterator[tuple[dict[str, np.ndarray], Any, list[int]]]:
-        policy, venv, n_envs = self.policy, self.venv, self.venv.num_envs
-        obs = venv.reset()
-        leaders = _leaders(venv.unwrapped.reset_infos)
-        starts = np.ones(n_envs, dtype=bool)
-        history = length = None
-        action_space = self.model.action_space
-        self.episodes = 0
-        while self.episodes < self.n_episodes:
-            obs_t: Any = obs_as_tensor(obs, policy.device)  # type: ignore[arg-type]
-            with th.no_grad():
-                if policy.uses_history:
-                    history, length = policy.advance_history(history, length, obs_t["obs"],
-                                                             th.as_tensor(starts, device=policy.device))
-                out = policy.act(obs_t, history, length, deterministic=self.deterministic)
-            yield obs, out, leaders  # type: ignore[misc]
-            actions = out.actions.cpu().numpy().reshape((n_envs, *action_space.shape))  # type: ignore[misc]
-            if isinstance(action_space, spaces.Box):
-                actions = np.clip(actions, action_space.low, action_space.high)
-            obs, _, starts, infos = venv.step(actions)
-            reset_infos = venv.unwrapped.reset_infos
-            leaders = _leaders([reset_infos[i] if starts[i] else infos[i] for i in range(n_envs)])
-            self.episodes += int(starts.sum())
-
-
 def _groups_by_role(policy: Any, deterministic: bool) -> bool:
     """Whether the policy's role vectors name a role (else agents are grouped by index)."""
     mode = getattr(policy, "role_mode", "none")

@@ -11,14 +11,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
-import torch as th
-from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.utils import obs_as_tensor
 from stable_baselines3.common.vec_env import VecEnv
+
+from sb3_rpmat.common.rollout import Rollout
 
 
 @dataclass
@@ -69,62 +67,36 @@ class OrderStats:
         return "\n".join(lines)
 
 
-def _leaders(infos: list[dict]) -> list[int | None]:
-    return [None if info.get("leader") is None else int(info["leader"]) for info in infos]
-
-
 def collect_order_stats(
     model: BaseAlgorithm, venv: VecEnv, n_episodes: int = 32, deterministic: bool = True
 ) -> OrderStats:
     """Run ``n_episodes`` episodes (at least) with the model's policy and count orders and roles.
 
-    The role encoder's observation window is carried through the loop exactly as
-    ``RPMATPolicy.predict`` does; ``venv`` may be normalised (the policy sees what it trained on).
+    ``venv`` may be normalised (the policy sees what it trained on).
 
     :raises ValueError: the policy has no agent order (MAPPO / IPPO act simultaneously)
     """
-    policy: Any = model.policy  # an RPMATPolicy (checked below)
-    if not hasattr(policy, "act") or not hasattr(policy, "advance_history"):
-        raise ValueError(f"{type(policy).__name__} acts for all agents at once: there is no order to report")
-    n_envs = venv.num_envs
+    rollout = Rollout(model, venv, n_episodes, deterministic)
     n = int(venv.observation_space["obs"].shape[0])  # type: ignore[index]
     agent_position = np.zeros((n, n), dtype=np.int64)
     role_counts: np.ndarray | None = None
-    leader_first = leader_steps = n_steps = episodes = 0
-    obs = venv.reset()
-    leaders = _leaders(venv.unwrapped.reset_infos)
-    starts = np.ones(n_envs, dtype=bool)
-    history = length = None
-    action_space = model.action_space
-    with th.no_grad():
-        while episodes < n_episodes:
-            obs_t: Any = obs_as_tensor(obs, policy.device)  # type: ignore[arg-type]
-            if policy.uses_history:
-                history, length = policy.advance_history(history, length, obs_t["obs"],
-                                                         th.as_tensor(starts, device=policy.device))
-            out = policy.act(obs_t, history, length, deterministic=deterministic)
-            order = out.order.cpu().numpy()  # (n_envs, n): order[:, k] = agent at position k
-            np.add.at(agent_position, (order, np.broadcast_to(np.arange(n), order.shape)), 1)
-            if out.roles is not None and policy.role_mode != "none":
-                roles = out.roles.argmax(-1).cpu().numpy()  # (n_envs, n) per agent
-                if role_counts is None:
-                    role_counts = np.zeros((out.roles.shape[-1], n), dtype=np.int64)
-                position_roles = np.take_along_axis(roles, order, 1)  # (n_envs, n): role of the k-th actor
-                np.add.at(role_counts, (position_roles, np.broadcast_to(np.arange(n), order.shape)), 1)
-            for i, leader in enumerate(leaders):
-                if leader is not None:
-                    leader_steps += 1
-                    leader_first += int(order[i, 0] == leader)
-            n_steps += n_envs
-            actions = out.actions.cpu().numpy().reshape((n_envs, *action_space.shape))  # type: ignore[misc]
-            if isinstance(action_space, spaces.Box):
-                actions = np.clip(actions, action_space.low, action_space.high)
-            obs, _, starts, infos = venv.step(actions)
-            reset_infos = venv.unwrapped.reset_infos
-            leaders = _leaders([reset_infos[i] if starts[i] else infos[i] for i in range(n_envs)])
-            episodes += int(starts.sum())
+    leader_first = leader_steps = n_steps = 0
+    positions = np.arange(n)
+    for _, out, leaders in rollout:
+        order = out.order.cpu().numpy()  # (n_envs, n): order[:, k] = agent at position k
+        np.add.at(agent_position, (order, np.broadcast_to(positions, order.shape)), 1)
+        if out.roles is not None and rollout.policy.role_mode != "none":
+            roles = out.roles.argmax(-1).cpu().numpy()  # (n_envs, n) per agent
+            if role_counts is None:
+                role_counts = np.zeros((out.roles.shape[-1], n), dtype=np.int64)
+            position_roles = np.take_along_axis(roles, order, 1)  # (n_envs, n): role of the k-th actor
+            np.add.at(role_counts, (position_roles, np.broadcast_to(positions, order.shape)), 1)
+        known = np.asarray(leaders) >= 0
+        leader_steps += int(known.sum())
+        leader_first += int((order[known, 0] == np.asarray(leaders)[known]).sum())
+        n_steps += len(leaders)
     return OrderStats(agent_position, role_counts, leader_first if leader_steps else None, leader_steps,
-                      n_steps, episodes)
+                      n_steps, rollout.episodes)
 
 
 def plot_order_stats(stats: OrderStats, path: str | Path, title: str = "") -> Path:
