@@ -16,15 +16,6 @@ from sb3_rpmat.mappo import IPPOPolicy, MAPPOPolicy
 POLICIES = [MAPPOPolicy, IPPOPolicy]
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """Tiny networks: one thread is faster than two fighting over shared cores."""
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
-
-
 N_AGENTS, N_FEATURES, N_ACTIONS, STATE_DIM = 3, 2, 4, 5
 
 
