@@ -21,10 +21,10 @@ order() {  # order game, n=2, k=4, T=4, both reveal modes, 40k env steps per run
     done
 }
 
-spread() {  # MPE simple_spread, 100k env steps per run
+spread() {  # MPE simple_spread, ${SPREAD_STEPS:-100000} env steps per run
     for seed in $SEEDS; do
         for algo in rpmat mat pmat mappo; do
-            "$PY" train.py --algo "$algo" --env spread -n 100000 --seed "$seed" --no-progress \
+            "$PY" train.py --algo "$algo" --env spread -n "${SPREAD_STEPS:-100000}" --seed "$seed" --no-progress \
                 -f "$LOGS/spread" --eval-freq 10000 --eval-episodes 16 --save-freq 0 > /dev/null
         done
     done
