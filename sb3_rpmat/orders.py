@@ -36,6 +36,19 @@ class OrderStats:
     leader_steps: int
     n_steps: int
     n_episodes: int
+    first_vs_leader: np.ndarray | None = None  # (n, n): [i, j] = steps with agent i first and leader j
+
+    @property
+    def leader_from_first_rate(self) -> float | None:
+        """How well the first actor tells who leads: the best map first agent -> leader, its hit rate.
+
+        1.0 for leader-first play, but also for any order that is a function of the leader (with
+        two agents, "the non-leader goes first" carries the same information); chance level for
+        an order that ignores the leader (a fixed order: the leader's base rate).
+        """
+        if self.first_vs_leader is None or not self.first_vs_leader.sum():
+            return None
+        return float(self.first_vs_leader.max(axis=1).sum() / self.first_vs_leader.sum())
 
     @property
     def n_agents(self) -> int:
@@ -63,7 +76,8 @@ class OrderStats:
             lines.append("")
         if self.leader_first_rate is not None:
             lines.append(f"leader-first rate: {self.leader_first_rate:.3f} over {self.leader_steps} steps "
-                         f"(chance {1 / self.n_agents:.3f})")
+                         f"(chance {1 / self.n_agents:.3f}); leader told by the first actor: "
+                         f"{self.leader_from_first_rate:.3f}")
         return "\n".join(lines)
 
 
@@ -81,6 +95,7 @@ def collect_order_stats(
     agent_position = np.zeros((n, n), dtype=np.int64)
     role_counts: np.ndarray | None = None
     leader_first = leader_steps = n_steps = 0
+    first_vs_leader = np.zeros((n, n), dtype=np.int64)
     positions = np.arange(n)
     for _, out, leaders in rollout:
         order = out.order.cpu().numpy()  # (n_envs, n): order[:, k] = agent at position k
@@ -94,9 +109,10 @@ def collect_order_stats(
         known = np.asarray(leaders) >= 0
         leader_steps += int(known.sum())
         leader_first += int((order[known, 0] == np.asarray(leaders)[known]).sum())
+        np.add.at(first_vs_leader, (order[known, 0], np.asarray(leaders)[known]), 1)
         n_steps += len(leaders)
     return OrderStats(agent_position, role_counts, leader_first if leader_steps else None, leader_steps,
-                      n_steps, rollout.episodes)
+                      n_steps, rollout.episodes, first_vs_leader if leader_steps else None)
 
 
 def plot_order_stats(stats: OrderStats, path: str | Path, title: str = "") -> Path:

@@ -145,6 +145,9 @@ def test_orders_fixed_order_is_diagonal_and_leader_first_matches_hand_count():
     assert stats.role_position is None
     assert stats.leader_steps == stats.n_steps
     assert stats.leader_first == _hand_count_leader_first(3, 5, steps_per_env, first_agent=0)
+    # a fixed order tells nothing about the leader: the best guess is the more frequent leader
+    led_by_0 = stats.leader_first / stats.leader_steps
+    assert stats.leader_from_first_rate == pytest.approx(max(led_by_0, 1 - led_by_0))
 
 
 def test_orders_counts_are_permutations_and_fix_roles_are_agent_ids(tmp_path):

@@ -41,6 +41,7 @@ MEMORYLESS_FIRST = (1.0 + (T - 1) * ORDER_BLIND) / T  # 0.72
 class Score:
     reward: float  # mean reward per step, greedy
     leader_first: float | None  # share of steps whose first actor is the leader
+    leader_told: float | None  # how well the first actor tells who leads (OrderStats.leader_from_first_rate)
 
 
 def train_and_score(algo: str, reveal: str, steps: int, seed: int = 0) -> Score:
@@ -53,8 +54,9 @@ def train_and_score(algo: str, reveal: str, steps: int, seed: int = 0) -> Score:
     eval_env = DummyVecEnv([lambda: envs.make_env("order_game", **game)] * 8)
     eval_env.seed(1000 + seed)
     returns, _ = evaluate_policy(model, eval_env, n_eval_episodes=96, deterministic=True, return_episode_rewards=True)
-    leader_first = collect_order_stats(model, eval_env, 64).leader_first_rate if transformer else None
-    score = Score(float(np.mean(returns)) / T, leader_first)
+    stats = collect_order_stats(model, eval_env, 64) if transformer else None
+    score = Score(float(np.mean(returns)) / T, stats and stats.leader_first_rate,
+                  stats and stats.leader_from_first_rate)
     print(f"\n{algo} reveal={reveal} steps={steps} seed={seed}: {score}")
     return score
 
@@ -63,7 +65,12 @@ def test_reveal_first_needs_role_history_and_a_learned_order():
     rpmat = train_and_score("rpmat", "first", 60_000)
     pmat = train_and_score("pmat", "first", 60_000)
     mat = train_and_score("mat", "first", 60_000)
-    assert rpmat.leader_first is not None and rpmat.leader_first >= 0.6  # leader first in most greedy orders
+    # the greedy order depends on who leads: the leader is first more often than chance, and the
+    # first actor tells who leads (with 2 agents "the non-leader first" works as well as
+    # "the leader first": the encoder then routes the leader's symbol to the first actor)
+    assert rpmat.leader_first is not None and rpmat.leader_first > 0.5
+    assert rpmat.leader_told is not None and rpmat.leader_told >= 0.9
+    assert max(pmat.leader_told or 0.0, mat.leader_told or 0.0) <= 0.75
     assert rpmat.reward >= MEMORYLESS_FIRST + 0.1
     assert rpmat.reward >= max(pmat.reward, mat.reward) + 0.08
     # without a history, no order can do much better than memoryless play
