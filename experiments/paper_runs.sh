@@ -3,16 +3,25 @@
 # machine allowed. Run folders land in ${LOGS:-logs/paper}/<algo>/<env>_<k>/; the report and
 # order statistics are built at the end. Usage: bash experiments/paper_runs.sh [order|spread|ant|report]
 set -euo pipefail
-cd "$(dirname "$0")/.."
+cd "${CODE:-$(dirname "$0")/..}"   # CODE: run a frozen checkout (e.g. a git worktree) of the code
 PY=${PY:-.venv/bin/python}
 LOGS=${LOGS:-logs/paper}
 SEEDS=${SEEDS:-"0 1 2"}
 PRESETS="rpmat pmat mat mat_random rpmat_fix rpmat_random mappo"
 
+done_already() {  # done_already DIR SEED ENV: a finished run (final zip) of this seed exists in DIR
+    local run
+    for run in "$1"/"$3"_*/; do
+        [ -f "$run/$3.zip" ] && grep -q "^seed: $2\$" "$run/config.yml" 2>/dev/null && return 0
+    done
+    return 1
+}
+
 order() {  # order game, n=2, k=4, T=4, both reveal modes, 40k env steps per run
     for reveal in first always; do
         for seed in $SEEDS; do
             for algo in $PRESETS; do
+                done_already "$LOGS/order_$reveal/$algo" "$seed" order_game && continue
                 "$PY" train.py --algo "$algo" --env order_game -n 40000 --seed "$seed" --no-progress \
                     -f "$LOGS/order_$reveal" --eval-freq 5000 --eval-episodes 32 --save-freq 0 \
                     --env-kwargs n_agents:2 n_symbols:4 episode_length:4 reveal:"$reveal" > /dev/null
@@ -24,6 +33,7 @@ order() {  # order game, n=2, k=4, T=4, both reveal modes, 40k env steps per run
 spread() {  # MPE simple_spread, ${SPREAD_STEPS:-100000} env steps per run
     for seed in $SEEDS; do
         for algo in rpmat mat pmat mappo; do
+            done_already "$LOGS/spread/$algo" "$seed" spread && continue
             "$PY" train.py --algo "$algo" --env spread -n "${SPREAD_STEPS:-100000}" --seed "$seed" --no-progress \
                 -f "$LOGS/spread" --eval-freq 10000 --eval-episodes 16 --save-freq 0 > /dev/null
         done
@@ -33,6 +43,7 @@ spread() {  # MPE simple_spread, ${SPREAD_STEPS:-100000} env steps per run
 ant() {  # MA-MuJoCo Ant 8x1: ${ANT_STEPS:-100000} env steps per run
     for seed in $SEEDS; do
         for algo in rpmat mat pmat mappo; do
+            done_already "$LOGS/ant/$algo" "$seed" ant8x1 && continue
             "$PY" train.py --algo "$algo" --env ant8x1 -n "${ANT_STEPS:-100000}" --seed "$seed" --no-progress \
                 -f "$LOGS/ant" --eval-freq 20000 --eval-episodes 3 --save-freq 0 > /dev/null
         done
