@@ -5,7 +5,7 @@
     python train.py --algo mat --env ant8x1 -n 2e5 --hyperparams learning_rate:lin_5e-4 "policy_kwargs:dict(n_embd=32)"
     python train.py -i logs/rpmat/ant8x1_1/rl_model_400000_steps.zip   # resume (Ctrl-C prints this)
 
-Everything lands in a run folder logs/<algo>/<env>_<k>/ (see sb3_rpmat/experiment.py).
+Everything lands in a run folder logs/<algo>/<env>_<k>/ (see sb3_rpmat/experiment/__init__.py).
 Resuming loads a zip, which runs pickled code: only load checkpoints you trust.
 """
 

@@ -1,0 +1,123 @@
+"""The experiment workflow behind ``train.py`` and ``evaluate.py``.
+
+Everything a script should not have to know lives here: where hyperparameters come from and
+which keys are valid, how a run folder is laid out, how the (normalised, monitored) vectorised
+env is built, how an interrupted run is checkpointed and resumed, and how a run folder or a
+checkpoint is loaded back for evaluation. A run folder looks like RL-Zoo's::
+
+    logs/<algo>/<env>_<k>/
+        config.yml          algo, env, env_kwargs, seed and the resolved hyperparameters
+        command.txt         every command line that trained this run (one per resume)
+        <env>.zip           the final model           vecnormalize.pkl
+        best_model.zip      best evaluation so far    best_model_vecnormalize.pkl
+        rl_model_<N>_steps.zip   periodic and interrupt checkpoints (+ rl_model_vecnormalize_<N>_steps.pkl)
+        evaluations.npz     EvalCallback's timesteps / results / ep_lengths
+        <i>.monitor.csv     one Monitor file per training env
+        tb_<j>/             TensorBoard events (when tensorboard is installed)
+
+Every user mistake raises :class:`ExperimentError` with a one-line message; the scripts print
+it and exit with a non-zero status.
+
+The package, one module per concern:
+
+- :mod:`~sb3_rpmat.experiment.hyperparams`: hyperparameter files, command-line values, validation
+- :mod:`~sb3_rpmat.experiment.runs`: run folders, ``config.yml``, checkpoint and statistics paths
+- :mod:`~sb3_rpmat.experiment.vec_env`: the vectorised env (:class:`JointVecNormalize`, :class:`SuccessInfo`)
+- :mod:`~sb3_rpmat.experiment.callbacks`: checkpoints, evaluation, interrupt handling, saving
+- :mod:`~sb3_rpmat.experiment.loading`: loading a run back, :func:`evaluate`, :func:`record_video`
+
+Every public name is importable from ``sb3_rpmat.experiment`` itself.
+"""
+
+from sb3_rpmat.experiment.callbacks import (
+    InterruptCallback,
+    SaveVecNormalizeCallback,
+    make_callbacks,
+    save_checkpoint,
+    save_model,
+)
+from sb3_rpmat.experiment.errors import ExperimentError
+from sb3_rpmat.experiment.hyperparams import (
+    EXPERIMENT_KEYS,
+    HYPERPARAMS_DIR,
+    RESERVED_KEYS,
+    SCHEDULE_KEYS,
+    get_algo,
+    load_hyperparams,
+    merge,
+    model_kwargs,
+    parse_pairs,
+    parse_value,
+    validate_hyperparams,
+)
+from sb3_rpmat.experiment.hyperparams import _read_sections as _read_sections  # used by tests/test_train.py
+from sb3_rpmat.experiment.loading import (
+    METRIC_KEYS,
+    LoadedRun,
+    check_spaces,
+    evaluate,
+    load_for_training,
+    load_run,
+    record_video,
+)
+from sb3_rpmat.experiment.runs import (
+    CHECKPOINT_RE,
+    append_command,
+    latest_checkpoint,
+    new_run_dir,
+    read_config,
+    remove_run_dir,
+    save_config,
+    tensorboard_dir,
+    vecnormalize_path,
+)
+from sb3_rpmat.experiment.vec_env import (
+    SUCCESS_KEYS,
+    VEC_ENVS,
+    JointVecNormalize,
+    SuccessInfo,
+    check_env_name,
+    make_env,
+)
+
+__all__ = [
+    "CHECKPOINT_RE",
+    "EXPERIMENT_KEYS",
+    "HYPERPARAMS_DIR",
+    "METRIC_KEYS",
+    "RESERVED_KEYS",
+    "SCHEDULE_KEYS",
+    "SUCCESS_KEYS",
+    "VEC_ENVS",
+    "ExperimentError",
+    "InterruptCallback",
+    "JointVecNormalize",
+    "LoadedRun",
+    "SaveVecNormalizeCallback",
+    "SuccessInfo",
+    "append_command",
+    "check_env_name",
+    "check_spaces",
+    "evaluate",
+    "get_algo",
+    "latest_checkpoint",
+    "load_for_training",
+    "load_hyperparams",
+    "load_run",
+    "make_callbacks",
+    "make_env",
+    "merge",
+    "model_kwargs",
+    "new_run_dir",
+    "parse_pairs",
+    "parse_value",
+    "read_config",
+    "record_video",
+    "remove_run_dir",
+    "save_checkpoint",
+    "save_config",
+    "save_model",
+    "tensorboard_dir",
+    "validate_hyperparams",
+    "vecnormalize_path",
+]

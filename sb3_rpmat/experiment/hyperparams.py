@@ -1,0 +1,223 @@
+"""Hyperparameter files: parsing, ``inherit``, merging, validation, schedules and model keywords."""
+
+from __future__ import annotations
+
+import ast
+import inspect
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import yaml
+from stable_baselines3.common.utils import LinearSchedule
+
+from sb3_rpmat.experiment.errors import ExperimentError
+from sb3_rpmat.presets import ALGOS, AlgoSpec, get_spec
+
+HYPERPARAMS_DIR = Path(__file__).resolve().parent.parent.parent / "hyperparams"
+#: keys of a hyperparameter section that configure the experiment, not the algorithm
+EXPERIMENT_KEYS = ("n_timesteps", "n_envs", "normalize", "normalize_kwargs", "env_kwargs",
+                   "eval_freq", "eval_episodes", "save_freq")
+#: algorithm arguments that the scripts set from their own flags
+RESERVED_KEYS = ("policy", "env", "seed", "device", "verbose", "tensorboard_log", "_init_setup_model")
+SCHEDULE_KEYS = ("learning_rate", "clip_range", "clip_range_vf")
+
+
+# ---------------------------------------------------------------------------------- parsing
+def _coerce(value: Any) -> Any:
+    """YAML 1.1 reads ``1e-4`` as a string: turn number-looking strings into numbers."""
+    if isinstance(value, str):
+        for cast in (int, float):
+            try:
+                return cast(value)
+            except ValueError:
+                pass
+    if isinstance(value, dict):
+        return {k: _coerce(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_coerce(v) for v in value]
+    return value
+
+
+def _parse_dict_call(text: str) -> dict[str, Any]:
+    """``dict(a=1, net_arch=[64, 64], activation_fn=nn.ReLU)`` -> a dict (names kept as strings)."""
+    try:
+        node = ast.parse(text.strip(), mode="eval").body
+    except SyntaxError as exc:
+        raise ExperimentError(f"cannot parse {text!r}: {exc.msg}") from None
+    if not (isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "dict"
+            and not node.args):
+        raise ExperimentError(f"expected dict(key=value, ...), got {text!r}")
+    out = {}
+    for kw in node.keywords:
+        if kw.arg is None:
+            raise ExperimentError(f"cannot parse {text!r}: ** is not supported")
+        try:
+            out[kw.arg] = ast.literal_eval(kw.value)
+        except ValueError:
+            out[kw.arg] = ast.unparse(kw.value)  # a name such as nn.ReLU, resolved later
+    return out
+
+
+def parse_value(text: str) -> Any:
+    """A command-line value: YAML (numbers, lists, ``{a: 1}``) or ``dict(...)``."""
+    if text.strip().startswith("dict("):
+        return _parse_dict_call(text)
+    try:
+        return _coerce(yaml.safe_load(text))
+    except yaml.YAMLError as exc:
+        raise ExperimentError(f"cannot parse value {text!r}: {exc.__class__.__name__}") from None
+
+
+def parse_pairs(pairs: Sequence[str] | None, flag: str = "--hyperparams") -> dict[str, Any]:
+    """``["key:value", ...]`` -> dict, values parsed with :func:`parse_value`."""
+    out: dict[str, Any] = {}
+    for pair in pairs or ():
+        key, sep, text = pair.partition(":")
+        if not sep or not key:
+            raise ExperimentError(f"{flag} expects key:value, got {pair!r}")
+        out[key.strip()] = parse_value(text)
+    return out
+
+
+def merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
+    """Recursive dict merge (``override`` wins; nested dicts such as policy_kwargs are merged)."""
+    out = dict(base)
+    for key, value in override.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+# ---------------------------------------------------------------------------- hyperparameters
+def get_algo(name: str) -> AlgoSpec:
+    """The preset ``name``, or an :class:`ExperimentError` listing the known ones."""
+    try:
+        return get_spec(name)
+    except KeyError as exc:
+        raise ExperimentError(str(exc.args[0])) from None
+
+
+def _read_sections(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, dict[str, Any]]:
+    """Sections of a hyperparameter file, after its ``inherit: <file stem>`` parent's."""
+    if path in seen:
+        raise ExperimentError(f"{path}: circular 'inherit'")
+    if not path.is_file():
+        raise ExperimentError(f"hyperparameter file {path} not found")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ExperimentError(f"{path}: invalid YAML ({exc.__class__.__name__})") from None
+    if not isinstance(data, dict):
+        raise ExperimentError(f"{path}: expected a mapping of sections")
+    parent = data.pop("inherit", None)
+    sections = _read_sections(path.parent / f"{parent}.yml", (*seen, path)) if parent else {}
+    for name, section in data.items():
+        section = section or {}
+        if not isinstance(section, dict):
+            raise ExperimentError(f"{path}: section {name!r} must be a mapping")
+        if isinstance(section.get("policy_kwargs"), str):
+            section["policy_kwargs"] = _parse_dict_call(section["policy_kwargs"])
+        sections[name] = merge(sections.get(name, {}), _coerce(section))
+    return sections
+
+
+def load_hyperparams(algo: str, env: str, conf_file: str | Path | None = None) -> dict[str, Any]:
+    """The ``default`` section of ``hyperparams/<algo>.yml`` merged with the ``<env>`` section.
+
+    :param algo: a preset name
+    :param env: an env name; envs without a section get the default one
+    :param conf_file: another YAML file with the same layout
+    """
+    get_algo(algo)
+    path = Path(conf_file) if conf_file else HYPERPARAMS_DIR / f"{algo}.yml"
+    sections = _read_sections(path)
+    return merge(sections.get("default", {}), sections.get(env, {}))
+
+
+def _init_params(cls: type, follow_kwargs: bool) -> set[str]:
+    """Named ``__init__`` parameters of ``cls``; with ``follow_kwargs`` also the parents' that ``**kwargs`` reaches."""
+    names: set[str] = set()
+    for klass in cls.__mro__:
+        if "__init__" not in vars(klass):
+            continue
+        params = inspect.signature(vars(klass)["__init__"]).parameters.values()
+        named = {p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)} - {"self"}
+        names |= named
+        forwards = any(p.kind is p.VAR_KEYWORD for p in params)
+        if not forwards or (named and not follow_kwargs):
+            break
+    return names
+
+
+def validate_hyperparams(algo: str, hp: Mapping[str, Any]) -> None:
+    """Raise :class:`ExperimentError` naming the first key that ``algo`` does not accept."""
+    spec = get_algo(algo)
+    algo_class, policy_class = spec.algo_class, spec.policy_class
+    valid = (_init_params(algo_class, follow_kwargs=True) - set(RESERVED_KEYS)) | set(EXPERIMENT_KEYS)
+    for key in hp:
+        if key in RESERVED_KEYS:
+            raise ExperimentError(f"hyperparameter {key!r} is set by a train.py flag (--{key.replace('_', '-')})")
+        if key not in valid:
+            raise ExperimentError(
+                f"unknown hyperparameter {key!r} for {algo} ({algo_class.__name__}); valid: {', '.join(sorted(valid))}"
+            )
+    policy_kwargs = hp.get("policy_kwargs") or {}
+    if not isinstance(policy_kwargs, Mapping):
+        raise ExperimentError(f"policy_kwargs must be a mapping, got {policy_kwargs!r}")
+    # policies: their own named parameters only (RPMATPolicy's **kwargs swallow SB3's loader arguments)
+    valid_policy = _init_params(policy_class, follow_kwargs=False) - {"observation_space", "action_space",
+                                                                       "lr_schedule"}
+    for key, value in policy_kwargs.items():
+        if key not in valid_policy:
+            raise ExperimentError(
+                f"unknown policy_kwargs key {key!r} for {algo} ({policy_class.__name__}); "
+                f"valid: {', '.join(sorted(valid_policy))}"
+            )
+        if key in spec.policy_kwargs and spec.policy_kwargs[key] != value:
+            raise ExperimentError(
+                f"policy_kwargs {key!r} is what makes the preset {algo!r} ({key}={spec.policy_kwargs[key]!r}); "
+                f"pick another --algo instead (known: {', '.join(ALGOS)})"
+            )
+    for key in ("n_envs", "n_timesteps"):
+        if key in hp and (not isinstance(hp[key], (int, float)) or hp[key] < 1):
+            raise ExperimentError(f"hyperparameter {key} must be a positive number, got {hp[key]!r}")
+
+
+def _schedule(value: Any) -> Any:
+    """``"lin_3e-4"`` -> a linear schedule from 3e-4 to 0; anything else unchanged."""
+    if isinstance(value, str) and value.startswith("lin_"):
+        try:
+            return LinearSchedule(float(value[4:]), 0.0, 1.0)
+        except ValueError:
+            raise ExperimentError(f"cannot parse schedule {value!r} (expected lin_<float>)") from None
+    return value
+
+
+def _resolve_name(value: Any, key: str) -> Any:
+    """``"nn.ReLU"`` / ``"th.optim.AdamW"`` -> the torch class."""
+    if not isinstance(value, str):
+        return value
+    import torch
+
+    obj: Any = {"nn": torch.nn, "th": torch, "torch": torch}
+    parts = value.split(".")
+    obj = obj.get(parts[0], getattr(torch.nn, parts[0], None))
+    for part in parts[1:]:
+        obj = getattr(obj, part, None)
+    if not isinstance(obj, type):
+        raise ExperimentError(f"policy_kwargs {key}: cannot resolve {value!r} (try nn.ReLU or th.optim.Adam)")
+    return obj
+
+
+def model_kwargs(hp: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Split resolved hyperparameters into ``(algo_kwargs, policy_kwargs)`` ready for the constructors."""
+    algo_kwargs = {k: _schedule(v) if k in SCHEDULE_KEYS else v for k, v in hp.items()
+                   if k not in EXPERIMENT_KEYS and k != "policy_kwargs"}
+    policy_kwargs = dict(hp.get("policy_kwargs") or {})
+    for key in ("activation_fn", "optimizer_class"):
+        if key in policy_kwargs:
+            policy_kwargs[key] = _resolve_name(policy_kwargs[key], key)
+    return algo_kwargs, policy_kwargs

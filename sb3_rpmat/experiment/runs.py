@@ -1,0 +1,96 @@
+"""Run folders: their names, ``config.yml``, ``command.txt``, checkpoint and statistics paths."""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from sb3_rpmat.experiment.errors import ExperimentError
+
+CHECKPOINT_RE = re.compile(r"^(?P<prefix>.+)_(?P<steps>\d+)_steps\.zip$")
+
+
+def new_run_dir(log_folder: str | Path, algo: str, env: str) -> Path:
+    """Create ``<log_folder>/<algo>/<env>_<k>`` with the next free ``k`` (from 1)."""
+    root = Path(log_folder) / algo
+    root.mkdir(parents=True, exist_ok=True)
+    pattern = re.compile(rf"^{re.escape(env)}_(\d+)$")
+    k = max([int(m.group(1)) for p in root.iterdir() if (m := pattern.match(p.name))], default=0)
+    while True:
+        k += 1
+        try:
+            (root / f"{env}_{k}").mkdir()
+            return root / f"{env}_{k}"
+        except FileExistsError:  # another run took it meanwhile
+            continue
+
+
+def save_config(run_dir: Path, config: Mapping[str, Any]) -> Path:
+    """Write ``config.yml`` (plain YAML: the hyperparameters as written, schedules as strings)."""
+    path = run_dir / "config.yml"
+    path.write_text(yaml.safe_dump(dict(config), sort_keys=False))
+    return path
+
+
+def append_command(run_dir: Path, argv: Sequence[str]) -> None:
+    """Append the command line to ``command.txt`` (one line per start or resume)."""
+    import shlex
+
+    with open(run_dir / "command.txt", "a") as fh:
+        fh.write(shlex.join(["python", *argv]) + "\n")
+
+
+def remove_run_dir(run_dir: Path) -> None:
+    """Remove a run folder that a failed start left with nothing but its config, command and monitor files."""
+    run_dir = Path(run_dir)
+    files = list(run_dir.iterdir()) if run_dir.is_dir() else []
+    if all(p.name in ("config.yml", "command.txt") or p.name.endswith(".monitor.csv") for p in files):
+        for p in files:
+            p.unlink()
+        run_dir.rmdir()
+
+
+def read_config(run_dir: Path) -> dict[str, Any]:
+    """``config.yml`` of a run folder (``ExperimentError`` if absent or unreadable)."""
+    path = Path(run_dir) / "config.yml"
+    if not path.is_file():
+        raise ExperimentError(f"{run_dir} has no config.yml (is it a run folder made by train.py?)")
+    try:
+        config = yaml.safe_load(path.read_text())
+    except yaml.YAMLError:
+        raise ExperimentError(f"{path} is not valid YAML") from None
+    if not isinstance(config, dict) or not {"algo", "env"} <= set(config):
+        raise ExperimentError(f"{path} lacks 'algo' or 'env'")
+    return config
+
+
+def vecnormalize_path(checkpoint: Path) -> Path:
+    """Where train.py keeps the VecNormalize statistics that belong to ``checkpoint``."""
+    checkpoint = Path(checkpoint)
+    match = CHECKPOINT_RE.match(checkpoint.name)
+    if match:
+        return checkpoint.with_name(f"{match['prefix']}_vecnormalize_{match['steps']}_steps.pkl")
+    if checkpoint.stem == "best_model":
+        return checkpoint.with_name("best_model_vecnormalize.pkl")
+    return checkpoint.with_name("vecnormalize.pkl")
+
+
+def latest_checkpoint(run_dir: Path) -> Path | None:
+    """The periodic or interrupt checkpoint with the most steps, if any."""
+    found = [(int(m["steps"]), p) for p in Path(run_dir).glob("*_steps.zip") if (m := CHECKPOINT_RE.match(p.name))]
+    return max(found)[1] if found else None
+
+
+def tensorboard_dir(requested: str | None, run_dir: Path) -> str | None:
+    """The TensorBoard folder: ``requested``, else the run folder; ``None`` when tensorboard is missing."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter  # noqa: F401
+    except ImportError:
+        if requested:
+            raise ExperimentError("--tensorboard-log needs the tensorboard package (pip install tensorboard)") from None
+        return None
+    return requested or str(run_dir)
