@@ -171,7 +171,7 @@ def test_ctrl_c_saves_checkpoint_and_resume_continues(tmp_path):
         (["--algo", "nope"], "unknown algorithm 'nope'"),
         (["--env", "nope"], "unknown environment 'nope'"),
         (["--env-kwargs", "n_agentz:2"], "n_agentz"),
-        (["--hyperparams", "batch_size:1"], "cannot build rpmat"),
+        (["--hyperparams", "policy_kwargs:dict(n_roles=1)"], "cannot build rpmat"),  # RoleEncoder needs >= 2
     ],
 )
 def test_bad_input_is_one_line_and_nonzero(extra, message, tmp_path, capsys):
