@@ -23,7 +23,7 @@ test: install  ## the default suite (minutes on 2 cores)
 	$(BIN)/python -m pytest -n 2 $(PYTEST_ARGS)
 
 slow: install  ## slow learning checks only
-	$(BIN)/python -m pytest -m slow
+	$(BIN)/python -m pytest -m slow -n 2 -rP
 
 test-all: install
 	$(BIN)/python -m pytest -n 2
