@@ -26,7 +26,7 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import DictRolloutBuffer
 from stable_baselines3.common.type_aliases import TensorDict
 
-from sb3_rpmat.policies import space_shape
+from sb3_rpmat.common.spaces import space_shape
 
 
 class RPMATRolloutSamples(NamedTuple):

@@ -36,68 +36,11 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
 from sb3_rpmat.common.agent_distributions import AgentActionHead, AgentDistribution, actions_to_agents
+from sb3_rpmat.common.spaces import joint_space_dims
 
-OBS_KEYS = ("obs", "state", "alive", "action_mask")
 CRITICS = ("central", "local")
 
 
-def _joint_space_dims(
-    observation_space: spaces.Space, action_space: spaces.Space
-) -> tuple[int, int, int, bool]:
-    """Check the joint env contract and read its sizes.
-
-    :return: ``(n_agents, obs_dim, action_dim, discrete)``
-    :raises ValueError: naming what is wrong and what the policy expects
-    """
-    contract = (
-        "MAPPOPolicy needs the joint multi-agent env of this project (envs.make_env): a spaces.Dict "
-        "observation with keys 'obs' Box(n_agents, obs_dim), 'state' Box(state_dim,), "
-        "'alive' Box(n_agents,), 'action_mask' Box(n_agents, A)"
-    )
-    if not isinstance(observation_space, spaces.Dict):
-        raise ValueError(f"{contract}; got observation space {observation_space}.")
-    missing = [key for key in OBS_KEYS if key not in observation_space.spaces]
-    if missing:
-        raise ValueError(f"{contract}; the observation space lacks {missing}.")
-    shapes = {}
-    for key, ndim in zip(OBS_KEYS, (2, 1, 1, 2)):
-        sub = observation_space[key]
-        if not isinstance(sub, spaces.Box) or len(sub.shape) != ndim:
-            raise ValueError(f"{contract}; got observation_space['{key}'] = {sub}.")
-        shapes[key] = sub.shape
-    n_agents, obs_dim = shapes["obs"]
-    if shapes["alive"] != (n_agents,) or shapes["action_mask"][0] != n_agents:
-        raise ValueError(
-            f"{contract}; 'obs' has {n_agents} agents but 'alive' is {shapes['alive']} "
-            f"and 'action_mask' is {shapes['action_mask']}."
-        )
-
-    if isinstance(action_space, spaces.MultiDiscrete):
-        nvec = np.asarray(action_space.nvec)
-        if nvec.shape != (n_agents,) or not np.all(nvec == nvec[0]):
-            raise ValueError(
-                f"MAPPOPolicy needs a flat MultiDiscrete([A] * n_agents) with n_agents={n_agents}; "
-                f"got {action_space}."
-            )
-        discrete, action_dim = True, int(nvec[0])
-    elif isinstance(action_space, spaces.Box):
-        if len(action_space.shape) != 2 or action_space.shape[0] != n_agents:
-            raise ValueError(
-                f"MAPPOPolicy needs a Box action space of shape (n_agents, act_dim) with "
-                f"n_agents={n_agents}; got {action_space}."
-            )
-        discrete, action_dim = False, int(action_space.shape[1])
-    else:
-        raise ValueError(
-            "MAPPOPolicy supports Box(n_agents, act_dim) and MultiDiscrete([A] * n_agents) actions; "
-            f"got {action_space}."
-        )
-    if shapes["action_mask"][1] != action_dim:
-        raise ValueError(
-            f"observation_space['action_mask'] is {shapes['action_mask']} but the action space has "
-            f"{action_dim} actions (or action dims) per agent; they must match."
-        )
-    return int(n_agents), int(obs_dim), action_dim, discrete
 
 
 def _mlp(in_dim: int, hidden: list[int], activation_fn: type[nn.Module]) -> tuple[nn.Sequential, int]:
@@ -157,8 +100,8 @@ class MAPPOPolicy(ActorCriticPolicy):
         optimizer_kwargs: dict[str, Any] | None = None,
     ) -> None:
         # Validate before SB3 builds anything, so a wrong env fails with our message.
-        self.n_agents, self.obs_dim, self.action_dim, self.discrete = _joint_space_dims(
-            observation_space, action_space
+        self.n_agents, self.obs_dim, self.action_dim, self.discrete = joint_space_dims(
+            observation_space, action_space, type(self).__name__
         )
         if critic not in CRITICS:
             raise ValueError(

@@ -26,6 +26,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 
 from sb3_rpmat.common.agent_distributions import sample_gumbel
+from sb3_rpmat.common.spaces import joint_space_dims, space_shape
 from sb3_rpmat.common.value_norm import ValueNormalizer
 from sb3_rpmat.distributions import PlackettLuce
 from sb3_rpmat.nn.decoder import OrderedDecoder
@@ -35,15 +36,7 @@ from sb3_rpmat.nn.role_encoder import RoleEncoder, RoleOutput
 
 ORDER_MODES = ("learned", "fixed", "random")
 ROLE_MODES = ("learned", "agent_id", "random", "none")
-OBS_KEYS = ("obs", "state", "alive", "action_mask")
 TensorDict = dict[str, th.Tensor]
-
-
-def space_shape(space: spaces.Space) -> tuple[int, ...]:
-    """The shape of a space that must have one (Box, MultiDiscrete, ...)."""
-    if space.shape is None:
-        raise ValueError(f"{space} has no shape")
-    return tuple(space.shape)
 
 
 class ActOutput(NamedTuple):
@@ -69,24 +62,6 @@ class EvalOutput(NamedTuple):
     order_entropy: th.Tensor  # (batch,)
     roles: RoleOutput | None
     scores: th.Tensor | None
-
-
-def check_joint_spaces(observation_space: spaces.Space, action_space: spaces.Space) -> tuple[int, int, bool]:
-    """Validate the joint env's spaces; return ``(n_agents, action_dim, discrete)``."""
-    if not isinstance(observation_space, spaces.Dict) or any(k not in observation_space.spaces for k in OBS_KEYS):
-        raise ValueError(
-            f"RPMAT needs the joint env's Dict observation with keys {OBS_KEYS} (build the env with "
-            f"envs.make_env or envs.joint.JointEnv); got {observation_space}"
-        )
-    n_agents = space_shape(observation_space["obs"])[0]
-    if isinstance(action_space, spaces.MultiDiscrete):
-        nvec = np.asarray(action_space.nvec)
-        if nvec.ndim != 1 or len(nvec) != n_agents or len(set(nvec.tolist())) != 1:
-            raise ValueError(f"expected MultiDiscrete([A] * {n_agents}) (padded, flat); got nvec={nvec}")
-        return n_agents, int(nvec[0]), True
-    if isinstance(action_space, spaces.Box) and len(action_space.shape) == 2 and action_space.shape[0] == n_agents:
-        return n_agents, int(action_space.shape[1]), False
-    raise ValueError(f"expected Box({n_agents}, act_dim) or MultiDiscrete actions; got {action_space}")
 
 
 class RPMATPolicy(ActorCriticPolicy):
@@ -133,7 +108,9 @@ class RPMATPolicy(ActorCriticPolicy):
         optimizer_kwargs: dict[str, Any] | None = None,
         **_sb3_kwargs: Any,  # use_sde etc., passed by SB3's loaders; meaningless here
     ) -> None:
-        self.n_agents, self.act_dim, self.discrete = check_joint_spaces(observation_space, action_space)
+        self.n_agents, self.obs_dim, self.act_dim, self.discrete = joint_space_dims(
+            observation_space, action_space, type(self).__name__
+        )
         if order not in ORDER_MODES:
             raise ValueError(f"order must be one of {ORDER_MODES}, got {order!r}")
         if roles not in ROLE_MODES:
@@ -144,7 +121,6 @@ class RPMATPolicy(ActorCriticPolicy):
             raise ValueError(f"history_len must be >= 1, got {history_len}")
         if decode not in ("cache", "recompute"):
             raise ValueError(f"decode must be 'cache' or 'recompute', got {decode!r}")
-        self.obs_dim = space_shape(observation_space["obs"])[1]
         self.n_embd, self.n_head, self.n_block = n_embd, n_head, n_block
         self.order_mode, self.role_mode = order, roles
         self.n_roles, self.role_hidden, self.history_len = n_roles, role_hidden, history_len

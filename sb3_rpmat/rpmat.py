@@ -32,7 +32,8 @@ from stable_baselines3.common.utils import explained_variance, obs_as_tensor
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_rpmat.buffers import RPMATRolloutBuffer, RPMATRolloutSamples
-from sb3_rpmat.policies import RPMATPolicy, TensorDict, space_shape
+from sb3_rpmat.common.spaces import space_shape
+from sb3_rpmat.policies import RPMATPolicy, TensorDict
 
 
 class RPMAT(PPO):

@@ -258,5 +258,5 @@ def test_bad_configuration_errors():
     with pytest.raises(ValueError, match="rank_coef"):
         RPMAT("RPMATPolicy", venv, rank_coef=-1.0)
     import gymnasium as gym
-    with pytest.raises(ValueError, match="joint env's Dict observation"):
+    with pytest.raises(ValueError, match="needs the joint multi-agent env"):
         RPMAT("RPMATPolicy", DummyVecEnv([lambda: gym.make("CartPole-v1")]))
