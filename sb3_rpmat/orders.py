@@ -11,8 +11,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.vec_env import VecEnv
 
@@ -42,9 +44,10 @@ class OrderStats:
     def leader_from_first_rate(self) -> float | None:
         """How well the first actor tells who leads: the best map first agent -> leader, its hit rate.
 
-        1.0 for leader-first play, but also for any order that is a function of the leader (with
-        two agents, "the non-leader goes first" carries the same information); chance level for
-        an order that ignores the leader (a fixed order: the leader's base rate).
+        1.0 for leader-first play, and for any order whose first actor is a function of the
+        leader (with two agents, "the non-leader goes first"); the leader's base rate for an
+        order that ignores it (a fixed order). An order can still carry the leader in a way this
+        misses: through which agent goes first *given the current observations*.
         """
         if self.first_vs_leader is None or not self.first_vs_leader.sum():
             return None
@@ -113,6 +116,45 @@ def collect_order_stats(
         n_steps += len(leaders)
     return OrderStats(agent_position, role_counts, leader_first if leader_steps else None, leader_steps,
                       n_steps, rollout.episodes, first_vs_leader if leader_steps else None)
+
+
+def order_follows_the_leader(model: BaseAlgorithm, n_agents: int, n_symbols: int, seed: int = 0) -> float:
+    """Order game, ``reveal="first"``: share of observations whose greedy order changes with the leader.
+
+    Two histories that differ only in the step-0 leader flag (agent 0 vs agent 1), then the same
+    step-1 observation: a policy whose order uses the role history must order them differently
+    (the decoder sees nothing else of the past); PMAT and MAT cannot (their order ignores history).
+    Observations are built in the order game's layout (one-hot symbol, leader flag, one-hot id);
+    agent 0 leading is compared with agent 1 leading, over all symbol combinations of agents 0
+    and 1 (the others, if any, see symbol 0).
+    """
+    policy: Any = model.policy
+    k, n = n_symbols, n_agents
+    rng = np.random.default_rng(seed)
+
+    def obs(symbols, flag_agent):
+        rows = np.zeros((1, n, k + 1 + n), np.float32)
+        for i, sym in enumerate(symbols):
+            rows[0, i, sym] = 1.0
+            rows[0, i, k + 1 + i] = 1.0
+        if flag_agent is not None:
+            rows[0, flag_agent, k] = 1.0
+        return {"obs": th.as_tensor(rows), "state": th.zeros(1, n * (k + 1)), "alive": th.ones(1, n),
+                "action_mask": th.ones(1, n, k)}
+
+    differ = total = 0
+    for a in range(k):
+        for b in range(k):
+            orders = []
+            first_symbols = rng.integers(k, size=n)
+            for leader in (0, 1):
+                first, now = obs(first_symbols, leader), obs((a, b) + (0,) * (n - 2), None)
+                hist, length = policy.advance_history(None, None, first["obs"], th.ones(1, dtype=th.bool))
+                hist, length = policy.advance_history(hist, length, now["obs"], th.zeros(1, dtype=th.bool))
+                orders.append(policy.act(now, hist, length, deterministic=True).order[0].tolist())
+            differ += int(orders[0] != orders[1])
+            total += 1
+    return differ / total
 
 
 def plot_order_stats(stats: OrderStats, path: str | Path, title: str = "") -> Path:

@@ -10,12 +10,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch as th
 import yaml
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import envs
 from sb3_rpmat import experiment, orders
 from sb3_rpmat.experiment import ExperimentError
+from sb3_rpmat.nn.role_encoder import RoleOutput
 from sb3_rpmat.presets import make_model
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -120,8 +122,8 @@ def test_bad_input_subprocess_has_no_traceback(tmp_path):
 
 
 # ----------------------------------------------------------------------------- order statistics
-def _order_env(n_envs: int = 3, seed: int = 5):
-    return experiment.make_env("order_game", GAME, n_envs=n_envs, seed=seed)
+def _order_env(n_envs: int = 3, seed: int = 5, **game):
+    return experiment.make_env("order_game", {**GAME, **game}, n_envs=n_envs, seed=seed)
 
 
 def _hand_count_leader_first(n_envs: int, seed: int, n_steps_per_env: int, first_agent: int) -> int:
@@ -193,3 +195,26 @@ def test_video_gif_of_ant(tmp_path):
     except ImportError:
         with pytest.raises(ExperimentError, match="imageio-ffmpeg"):
             experiment.record_video(run, tmp_path / "ant.mp4", max_frames=2)
+
+
+@pytest.mark.parametrize("algo", ["pmat", "rpmat_fix", "rpmat_random"])
+def test_order_ignores_the_leader_without_a_role_history(algo):
+    model = make_model(algo, _order_env(reveal="first"), n_steps=8, batch_size=8, seed=3)
+    assert orders.order_follows_the_leader(model, GAME["n_agents"], 4) == 0.0
+
+
+def test_order_follows_the_leader_when_roles_read_the_first_step(monkeypatch):
+    """A role encoder that reads the step-0 leader flag, and scores = role 0: the order must follow it."""
+    model = make_model("rpmat", _order_env(reveal="first"), n_steps=8, batch_size=8, seed=3)
+    policy = model.policy
+    flag_column = 4  # one-hot of 4 symbols, then the flag
+
+    def flag_roles(history, length):  # history (B, H, n, d), right-aligned: step 0 sits at H - length
+        first_step = history[th.arange(history.shape[0]), history.shape[1] - length]  # (B, n, d)
+        logits = th.zeros(*first_step.shape[:2], policy.n_roles)
+        logits[..., 0] = 20.0 * first_step[..., flag_column]
+        return RoleOutput(logits, logits, length)
+
+    monkeypatch.setattr(policy.role_encoder, "forward", flag_roles)
+    monkeypatch.setattr(policy.scorer, "forward", lambda roles, o_hat: roles[..., 0])
+    assert orders.order_follows_the_leader(model, GAME["n_agents"], 4) == 1.0

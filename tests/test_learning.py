@@ -22,7 +22,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 import envs
 from envs.order_game import expected_rewards
 from sb3_rpmat import get_spec, make_model
-from sb3_rpmat.orders import collect_order_stats
+from sb3_rpmat.orders import collect_order_stats, order_follows_the_leader
 
 pytestmark = pytest.mark.slow
 
@@ -42,6 +42,7 @@ class Score:
     reward: float  # mean reward per step, greedy
     leader_first: float | None  # share of steps whose first actor is the leader
     leader_told: float | None  # how well the first actor tells who leads (OrderStats.leader_from_first_rate)
+    order_follows_leader: float | None  # sb3_rpmat.orders.order_follows_the_leader
 
 
 def train_and_score(algo: str, reveal: str, steps: int, seed: int = 0) -> Score:
@@ -55,8 +56,11 @@ def train_and_score(algo: str, reveal: str, steps: int, seed: int = 0) -> Score:
     eval_env.seed(1000 + seed)
     returns, _ = evaluate_policy(model, eval_env, n_eval_episodes=96, deterministic=True, return_episode_rewards=True)
     stats = collect_order_stats(model, eval_env, 64) if transformer else None
+    follows = None
+    if transformer and reveal == "first":
+        follows = order_follows_the_leader(model, GAME["n_agents"], GAME["n_symbols"])
     score = Score(float(np.mean(returns)) / T, stats and stats.leader_first_rate,
-                  stats and stats.leader_from_first_rate)
+                  stats and stats.leader_from_first_rate, follows)
     print(f"\n{algo} reveal={reveal} steps={steps} seed={seed}: {score}")
     return score
 
@@ -65,12 +69,12 @@ def test_reveal_first_needs_role_history_and_a_learned_order():
     rpmat = train_and_score("rpmat", "first", 60_000)
     pmat = train_and_score("pmat", "first", 60_000)
     mat = train_and_score("mat", "first", 60_000)
-    # the greedy order depends on who leads: the leader is first more often than chance, and the
-    # first actor tells who leads (with 2 agents "the non-leader first" works as well as
-    # "the leader first": the encoder then routes the leader's symbol to the first actor)
-    assert rpmat.leader_first is not None and rpmat.leader_first > 0.5
-    assert rpmat.leader_told is not None and rpmat.leader_told >= 0.9
-    assert max(pmat.leader_told or 0.0, mat.leader_told or 0.0) <= 0.75
+    # The greedy order carries who leads. It need not put the leader first: any order that is a
+    # function of the leader and the current symbols tells the decoder which symbol to play
+    # (with 2 agents, "non-leader first" does, and so do symbol-dependent codes), so the
+    # leader-first rate is reported, not asserted; the counterfactual test is asserted instead.
+    assert rpmat.order_follows_leader is not None and rpmat.order_follows_leader >= 0.75
+    assert pmat.order_follows_leader == 0.0  # scores from the current observation only
     assert rpmat.reward >= MEMORYLESS_FIRST + 0.1
     assert rpmat.reward >= max(pmat.reward, mat.reward) + 0.08
     # without a history, no order can do much better than memoryless play
