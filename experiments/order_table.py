@@ -14,7 +14,7 @@ import numpy as np
 
 from envs.order_game import expected_rewards
 from sb3_rpmat.experiment import evaluate, load_run
-from sb3_rpmat.orders import collect_order_stats
+from sb3_rpmat.orders import collect_order_stats, order_follows_the_leader
 
 
 def score_run(run_dir: Path, episodes: int) -> dict[str, float]:
@@ -22,10 +22,13 @@ def score_run(run_dir: Path, episodes: int) -> dict[str, float]:
     venv = run.make_env(n_envs=8, seed=10_000)
     result = evaluate(run.model, venv, n_episodes=episodes)
     row = {"reward": float(result["returns"].mean() / result["lengths"].mean()), "leader_first": np.nan,
-           "leader_told": np.nan}
+           "leader_told": np.nan, "order_follows_leader": np.nan}
     if hasattr(run.model.policy, "act"):
         stats = collect_order_stats(run.model, venv, episodes)
         row.update(leader_first=stats.leader_first_rate, leader_told=stats.leader_from_first_rate)
+        if run.env_kwargs.get("reveal") == "first":
+            kw = run.env_kwargs
+            row["order_follows_leader"] = order_follows_the_leader(run.model, kw["n_agents"], kw["n_symbols"])
     return row
 
 
@@ -50,11 +53,12 @@ def main() -> None:
     lines = [f"Order game {config}: greedy play over {args.episodes} episodes per run, mean ± std over runs.",
              f"Reference: order-blind {ref['order_blind']:.3f}, fixed/random order with copying "
              f"{ref['fixed_order']:.4f}, leader first 1.", "",
-             "| algorithm | runs | reward per step | leader first | leader told by first actor |", "|---|---|---|---|---|"]
+             "| algorithm | runs | reward per step | leader first | leader told by first actor "
+             "| order follows the step-0 leader |", "|---|---|---|---|---|---|"]
     for algo in dict.fromkeys(r["algo"] for r in rows):
         mine = [r for r in rows if r["algo"] == algo]
         cells = []
-        for key in ("reward", "leader_first", "leader_told"):
+        for key in ("reward", "leader_first", "leader_told", "order_follows_leader"):
             values = np.array([r[key] for r in mine], dtype=float)
             cells.append("—" if np.isnan(values).all() else f"{np.nanmean(values):.3f} ± {np.nanstd(values):.3f}")
         lines.append(f"| {algo} | {len(mine)} | " + " | ".join(cells) + " |")
