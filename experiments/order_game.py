@@ -9,41 +9,25 @@ import argparse
 import json
 import time
 
-import numpy as np
 import torch as th
-from stable_baselines3.common.utils import obs_as_tensor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import envs
 from envs.order_game import expected_rewards
 from sb3_rpmat import make_model
+from sb3_rpmat.experiment import evaluate
+from sb3_rpmat.orders import collect_order_stats
 
 
 def evaluate_order_game(model, env_kwargs: dict, episodes: int = 100, seed: int = 123) -> dict[str, float]:
     """Greedy play: mean reward per step and how often the leader acts first (learned orders)."""
-    env = envs.make_env("order_game", **env_kwargs)
-    policy = model.policy
-    rewards, leader_first = [], []
-    for ep in range(episodes):
-        obs, info = env.reset(seed=seed + ep)
-        hist = length = None
-        done = False
-        start = th.ones(1, dtype=th.bool)
-        while not done:
-            obs_t = obs_as_tensor({k: v[None] for k, v in obs.items()}, policy.device)
-            if getattr(policy, "uses_history", False):
-                hist, length = policy.advance_history(hist, length, obs_t["obs"], start)
-            if hasattr(policy, "act"):
-                out = policy.act(obs_t, hist, length, deterministic=True)
-                action = out.actions[0].cpu().numpy()
-                leader_first.append(float(out.order[0, 0].item() == info["leader"]))
-            else:
-                action, _ = model.predict(obs, deterministic=True)
-            obs, reward, terminated, truncated, info = env.step(action)
-            rewards.append(reward)
-            start = th.zeros(1, dtype=th.bool)
-            done = terminated or truncated
-    return {"reward": float(np.mean(rewards)), "leader_first": float(np.mean(leader_first)) if leader_first else float("nan")}
+    venv = DummyVecEnv([lambda: envs.make_env("order_game", **env_kwargs)] * 4)
+    venv.seed(seed)
+    result = evaluate(model, venv, n_episodes=episodes)
+    leader_first = float("nan")
+    if hasattr(model.policy, "act"):
+        leader_first = collect_order_stats(model, venv, episodes).leader_first_rate
+    return {"reward": float(result["returns"].mean() / result["lengths"].mean()), "leader_first": leader_first}
 
 
 def main() -> None:

@@ -30,25 +30,18 @@ order() {  # order game, n=2, k=4, T=4, both reveal modes, 40k env steps per run
     done
 }
 
-spread() {  # MPE simple_spread, ${SPREAD_STEPS:-100000} env steps per run
+four_algos() {  # four_algos ENV GROUP STEPS EVAL_FREQ EVAL_EPISODES: rpmat, mat, pmat, mappo per seed
     for seed in $SEEDS; do
         for algo in rpmat mat pmat mappo; do
-            done_already "$LOGS/spread/$algo" "$seed" spread && continue
-            "$PY" train.py --algo "$algo" --env spread -n "${SPREAD_STEPS:-100000}" --seed "$seed" --no-progress \
-                -f "$LOGS/spread" --eval-freq 10000 --eval-episodes 16 --save-freq 0 > /dev/null
+            done_already "$LOGS/$2/$algo" "$seed" "$1" && continue
+            "$PY" train.py --algo "$algo" --env "$1" -n "$3" --seed "$seed" --no-progress \
+                -f "$LOGS/$2" --eval-freq "$4" --eval-episodes "$5" --save-freq 0 > /dev/null
         done
     done
 }
 
-ant() {  # MA-MuJoCo Ant 8x1: ${ANT_STEPS:-100000} env steps per run
-    for seed in $SEEDS; do
-        for algo in rpmat mat pmat mappo; do
-            done_already "$LOGS/ant/$algo" "$seed" ant8x1 && continue
-            "$PY" train.py --algo "$algo" --env ant8x1 -n "${ANT_STEPS:-100000}" --seed "$seed" --no-progress \
-                -f "$LOGS/ant" --eval-freq 20000 --eval-episodes 3 --save-freq 0 > /dev/null
-        done
-    done
-}
+spread() { four_algos spread spread "${SPREAD_STEPS:-100000}" 10000 16; }  # MPE simple_spread
+ant() { four_algos ant8x1 ant "${ANT_STEPS:-100000}" 20000 3; }           # MA-MuJoCo Ant 8x1
 
 report() {
     for group in order_first order_always spread ant; do
