@@ -163,8 +163,8 @@ class RPMAT(PPO):
             rollout_buffer.set_history_prefix(self._history[:, :-1].cpu().numpy())
         callback.on_rollout_start()
         n_agents = self.policy.n_agents
+        obs_tensor = cast(TensorDict, obs_as_tensor(self._last_obs, self.device))  # type: ignore[arg-type]
         for _ in range(n_rollout_steps):
-            obs_tensor = cast(TensorDict, obs_as_tensor(self._last_obs, self.device))  # type: ignore[arg-type]
             out = self.policy.act(obs_tensor, self._history, self._history_length)
             actions = out.actions.cpu().numpy()
             new_obs, rewards, dones, infos = env.step(self._env_actions(actions))
@@ -189,14 +189,14 @@ class RPMAT(PPO):
             )
             self._last_obs = new_obs  # type: ignore[assignment]
             self._last_episode_starts = dones
+            obs_tensor = cast(TensorDict, obs_as_tensor(new_obs, self.device))  # type: ignore[arg-type]
             if self._history is not None:
-                new_agent_obs = cast(TensorDict, obs_as_tensor(new_obs, self.device))["obs"]  # type: ignore[arg-type]
                 starts = th.as_tensor(dones, device=self.device)
                 self._history, self._history_length = self.policy.advance_history(
-                    self._history, self._history_length, new_agent_obs, starts
+                    self._history, self._history_length, obs_tensor["obs"], starts
                 )
 
-        last_values = self.policy.agent_values(cast(TensorDict, obs_as_tensor(new_obs, self.device)))  # type: ignore[arg-type]
+        last_values = self.policy.agent_values(obs_tensor)
         rollout_buffer.compute_returns_and_advantage(last_values=last_values, dones=dones)
         callback.update_locals(locals())
         callback.on_rollout_end()
