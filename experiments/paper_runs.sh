@@ -7,7 +7,8 @@ cd "${CODE:-$(dirname "$0")/..}"   # CODE: run a frozen checkout (e.g. a git wor
 PY=${PY:-.venv/bin/python}
 LOGS=${LOGS:-logs/paper}
 SEEDS=${SEEDS:-"0 1 2"}
-PRESETS="rpmat pmat mat mat_random rpmat_fix rpmat_random mappo"
+PRESETS=${PRESETS:-"rpmat pmat mat mat_random rpmat_fix rpmat_random mappo"}  # order game
+ALGOS=${ALGOS:-"rpmat mat pmat mappo"}                                           # spread, ant
 
 done_already() {  # done_already DIR SEED ENV: a finished run (final zip) of this seed exists in DIR
     local run
@@ -17,14 +18,16 @@ done_already() {  # done_already DIR SEED ENV: a finished run (final zip) of thi
     return 1
 }
 
-order() {  # order game, n=2, k=4, T=4, both reveal modes, 40k env steps per run
+order() {  # order game, k=4, T=4, both reveal modes; n=2 (40k env steps) or N_AGENTS=4 (ORDER_STEPS)
+    local n=${N_AGENTS:-2} steps=${ORDER_STEPS:-40000} group
     for reveal in first always; do
+        group=order_$reveal$([ "$n" = 2 ] || echo "_n$n")
         for seed in $SEEDS; do
             for algo in $PRESETS; do
-                done_already "$LOGS/order_$reveal/$algo" "$seed" order_game && continue
-                "$PY" train.py --algo "$algo" --env order_game -n 40000 --seed "$seed" --no-progress \
-                    -f "$LOGS/order_$reveal" --eval-freq 5000 --eval-episodes 32 --save-freq 0 \
-                    --env-kwargs n_agents:2 n_symbols:4 episode_length:4 reveal:"$reveal" > /dev/null
+                done_already "$LOGS/$group/$algo" "$seed" order_game && continue
+                "$PY" train.py --algo "$algo" --env order_game -n "$steps" --seed "$seed" --no-progress \
+                    -f "$LOGS/$group" --eval-freq 5000 --eval-episodes 32 --save-freq 0 \
+                    --env-kwargs n_agents:"$n" n_symbols:4 episode_length:4 reveal:"$reveal" > /dev/null
             done
         done
     done
@@ -32,7 +35,7 @@ order() {  # order game, n=2, k=4, T=4, both reveal modes, 40k env steps per run
 
 four_algos() {  # four_algos ENV GROUP STEPS EVAL_FREQ EVAL_EPISODES: rpmat, mat, pmat, mappo per seed
     for seed in $SEEDS; do
-        for algo in rpmat mat pmat mappo; do
+        for algo in $ALGOS; do
             done_already "$LOGS/$2/$algo" "$seed" "$1" && continue
             "$PY" train.py --algo "$algo" --env "$1" -n "$3" --seed "$seed" --no-progress \
                 -f "$LOGS/$2" --eval-freq "$4" --eval-episodes "$5" --save-freq 0 > /dev/null
@@ -44,7 +47,7 @@ spread() { four_algos spread spread "${SPREAD_STEPS:-100000}" 10000 16; }  # MPE
 ant() { four_algos ant8x1 ant "${ANT_STEPS:-100000}" 20000 3; }           # MA-MuJoCo Ant 8x1
 
 report() {
-    for group in order_first order_always spread ant; do
+    for group in order_first order_always order_first_n4 order_always_n4 spread ant; do
         [ -d "$LOGS/$group" ] || continue
         "$PY" evaluate.py --report "$LOGS/$group"/* --out "results/$group"
     done
