@@ -1,9 +1,9 @@
 """Action generation: the policy's rollout forward with the KV cache vs MAT-style full-prefix recompute.
 
 One call is ``RPMATPolicy.act`` on a batch of joint observations: encoder, role encoder (GRU over
-a full ``history_len`` window), RGCA scores, Plackett-Luce order and the autoregressive decoder
-(the MAT preset has a fixed order and no role encoder or scorer). The two decoding modes of the
-same weights take turns in interleaved rounds (``decode="cache"``: keys/values kept, one token per
+a full ``history_len`` window; one GRU step for ``rpmat_recurrent``), RGCA scores, Plackett-Luce
+order and the autoregressive decoder (the MAT preset has a fixed order and no role encoder or
+scorer). The two decoding modes of the same weights take turns in interleaved rounds (``decode="cache"``: keys/values kept, one token per
 position; ``decode="recompute"``: the decoder rerun on the whole prefix at every position, as
 the official MAT does). Sizes are ant8x1's (obs 40, act 1, n_embd 64, 1 block, 1 head);
 observations are synthetic tensors with the joint env's keys, so any ``n_agents`` works.
@@ -163,8 +163,8 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
         times = interleaved({m: act_fn(policy, m, obs, history, length, device) for m in MODES}, rounds, calls)
         for mode in MODES:
             samples[(algo, n, batch, mode)] = times[mode]
-        if algo == "rpmat" and batch == 8:
-            breakdown[f"n={n}"] = parts(policy, obs, history, length, device, max(3, rounds // 2))
+        if algo in ("rpmat", "rpmat_recurrent") and batch == 8:
+            breakdown[f"{algo} n={n}"] = parts(policy, obs, history, length, device, max(3, rounds // 2))
         for mode in MODES:
             ms = float(np.median(times[mode])) * 1e3
             rows.append({
@@ -198,13 +198,14 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
     def ratio(algo: str, n: int, batch: int = 8) -> float:
         return median_ratio(samples[(algo, n, batch, "cache")], samples[(algo, n, batch, "recompute")])
 
-    if ("rpmat", 8, 8, "cache") in samples:
-        targets.append(check("rpmat cache/recompute, n=8, batch 8", ratio("rpmat", 8), 0.6))
-    if ("rpmat", 32, 8, "cache") in samples:
-        targets.append(check("rpmat cache/recompute, n=32, batch 8", ratio("rpmat", 32), 0.35))
-    if ("rpmat", 8, 8, "cache") in samples and ("rpmat", 32, 8, "cache") in samples:
-        scaling = np.median(samples[("rpmat", 32, 8, "cache")]) / np.median(samples[("rpmat", 8, 8, "cache")])
-        targets.append(check("rpmat cache time n=32 / n=8, batch 8", float(scaling), 5.0))
+    for algo in ("rpmat", "rpmat_recurrent"):
+        if (algo, 8, 8, "cache") in samples:
+            targets.append(check(f"{algo} cache/recompute, n=8, batch 8", ratio(algo, 8), 0.6))
+        if (algo, 32, 8, "cache") in samples:
+            targets.append(check(f"{algo} cache/recompute, n=32, batch 8", ratio(algo, 32), 0.35))
+        if (algo, 8, 8, "cache") in samples and (algo, 32, 8, "cache") in samples:
+            scaling = np.median(samples[(algo, 32, 8, "cache")]) / np.median(samples[(algo, 8, 8, "cache")])
+            targets.append(check(f"{algo} cache time n=32 / n=8, batch 8", float(scaling), 5.0))
     payload = {"args": vars(args), "rows": rows, "targets": targets, "rpmat_act_split_ms": breakdown,
                "cache_vs_recompute_max_abs_diff": diffs, "decoder_ops_per_position": ops}
     write_json("generation", args, payload)
@@ -213,7 +214,8 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
 
 if __name__ == "__main__":
     p = parser(__doc__.splitlines()[0])
-    p.add_argument("--algos", nargs="+", default=["rpmat", "mat"], help="presets (sb3_rpmat.presets.ALGOS)")
+    p.add_argument("--algos", nargs="+", default=["rpmat", "rpmat_recurrent", "mat"],
+                   help="presets (sb3_rpmat.presets.ALGOS)")
     p.add_argument("--agents", nargs="+", type=int, default=[8, 32], help="numbers of agents")
     p.add_argument("--batches", nargs="+", type=int, default=[8, 40], help="batch sizes (envs per call)")
     p.add_argument("--rounds", type=int, default=21, help="interleaved rounds (medians over them)")

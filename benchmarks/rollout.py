@@ -138,9 +138,10 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
                 if row["algorithm"] == algo and row["batch"] == n_envs:
                     row["policy %"] = 100 * shares.get("policy", 0.0)
                     row["env %"] = 100 * shares.get("env.step", 0.0)
-        if "rpmat" in rates:
-            targets.append(check(f"rpmat rollout / raw env-steps/s (n_envs={n_envs})",
-                                 median_ratio(np.asarray(rates["rpmat"]), raw), 0.7, at_least=True))
+        for algo in ("rpmat", "rpmat_recurrent"):
+            if algo in rates:
+                targets.append(check(f"{algo} rollout / raw env-steps/s (n_envs={n_envs})",
+                                     median_ratio(np.asarray(rates[algo]), raw), 0.7, at_least=True))
     raw_env.close()
     print(f"{args.env}: SubprocVecEnv (fork) on {len(__import__('os').sched_getaffinity(0))} cores; batch = n_envs; "
           "ms/call = one step of all envs (raw: one env step); ratio = rate / raw rate (one env, one core, random "
@@ -154,7 +155,8 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
 if __name__ == "__main__":
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--env", default="ant8x1", help="registered env (envs.list_envs())")
-    p.add_argument("--algos", nargs="+", default=["rpmat", "mappo"], help="presets whose rollouts are timed")
+    p.add_argument("--algos", nargs="+", default=["rpmat", "rpmat_recurrent", "mappo"],
+                   help="presets whose rollouts are timed")
     p.add_argument("--n-envs", nargs="+", type=int, default=[8, 16, 32], help="SubprocVecEnv sizes")
     p.add_argument("--steps-per-rollout", type=int, default=1024, help="env steps per timed sample (all envs)")
     p.add_argument("--rounds", type=int, default=4, help="interleaved rounds")

@@ -104,8 +104,7 @@ def rpmat_minibatch_parts(model) -> dict[str, Callable[[], None]]:
     obs = batch.observations
     with th.no_grad():
         o_hat, _ = policy.encoder(obs["obs"])
-        role = policy.role_encoder(batch.history, batch.history_length)
-        g = policy.role_encoder.assign(role.logits, batch.role_noise)
+        g, _, _ = policy._role_vectors(obs, batch.history, batch.history_length, batch.role_noise, False)
     o_hat = o_hat.requires_grad_()
 
     def backward(fn: Callable[[], th.Tensor]) -> Callable[[], None]:
@@ -117,8 +116,8 @@ def rpmat_minibatch_parts(model) -> dict[str, Callable[[], None]]:
 
     return {
         "encoder": backward(lambda: policy.encoder(obs["obs"])[0]),
-        "role encoder (GRU over the window)": backward(
-            lambda: policy.role_encoder(batch.history, batch.history_length).logits),
+        "role encoder": backward(
+            lambda: policy._role_vectors(obs, batch.history, batch.history_length, batch.role_noise, False)[0]),
         "RGCA": backward(lambda: policy.scorer(g, o_hat)),
         "decoder (teacher-forced)": backward(
             lambda: policy.decoder.evaluate(o_hat, batch.orders, batch.actions, obs["action_mask"])[0]),
@@ -167,9 +166,10 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
         minibatch[algo] = {k: float(np.median(v)) * 1e3 for k, v in t.items()}
 
     parts = {}
-    if "rpmat" in models:
-        t = interleaved(rpmat_minibatch_parts(models["rpmat"][0]), 3 if args.quick else 10, calls=2)
-        parts = {k: float(np.median(v)) * 1e3 for k, v in t.items()}
+    for algo in ("rpmat", "rpmat_recurrent"):
+        if algo in models:
+            t = interleaved(rpmat_minibatch_parts(models[algo][0]), 3 if args.quick else 10, calls=2)
+            parts[algo] = {k: float(np.median(v)) * 1e3 for k, v in t.items()}
 
     print(f"learn() per rollout of {rollout} env steps ({args.n_envs} envs x {args.n_steps} steps, batch "
           f"{args.batch_size}, {args.n_epochs} epochs), {device}, {th.get_num_threads()} thread(s), median of "
@@ -177,14 +177,15 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
     print_table(rows, extra=("rollout %", "update %", "policy %", "env %"))
     for algo, d in minibatch.items():
         print(f"  one minibatch of {args.batch_size} ({algo}): " + ", ".join(f"{k} {v:.2f} ms" for k, v in d.items()))
-    if parts:
-        print("  RPMAT minibatch, forward+backward per network (ms): "
-              + ", ".join(f"{k} {v:.2f}" for k, v in parts.items()))
+    for algo, d in parts.items():
+        print(f"  {algo} minibatch, forward+backward per network (ms): "
+              + ", ".join(f"{k} {v:.2f}" for k, v in d.items()))
     targets = []
-    if "rpmat" in models and base == "mappo":
-        targets.append(check("rpmat env-steps/s / mappo env-steps/s",
-                             median_ratio(rollout / np.asarray(walls["rpmat"]), rollout / np.asarray(walls["mappo"])),
-                             0.5, at_least=True))
+    for algo in ("rpmat", "rpmat_recurrent"):
+        if algo in models and base == "mappo":
+            targets.append(check(f"{algo} env-steps/s / mappo env-steps/s",
+                                 median_ratio(rollout / np.asarray(walls[algo]), rollout / np.asarray(walls["mappo"])),
+                                 0.5, at_least=True))
     payload = {"args": vars(args), "rows": rows, "split": splits, "minibatch_ms": minibatch,
                "rpmat_minibatch_forward_backward_ms": parts,
                "learn_seconds": walls, "targets": targets}
@@ -195,7 +196,8 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
 if __name__ == "__main__":
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--env", default="ant8x1", help="registered env (envs.list_envs())")
-    p.add_argument("--algos", nargs="+", default=["rpmat", "mat", "mappo"], help="presets; the ratio is against mappo")
+    p.add_argument("--algos", nargs="+", default=["rpmat", "rpmat_recurrent", "mat", "mappo"],
+                   help="presets; the ratio is against mappo")
     p.add_argument("--n-envs", type=int, default=8, help="DummyVecEnv size")
     p.add_argument("--n-steps", type=int, default=100, help="rollout steps per env")
     p.add_argument("--batch-size", type=int, default=100, help="minibatch size (MAT's MuJoCo setting: 100)")

@@ -10,7 +10,9 @@ storage and flattening) with the fields the order and the role encoder need:
 * ``role_noise`` ``(T, E, n, d)``: the Gumbel noise (or random roles) of the role sample;
 * ``history_length`` ``(T, E)`` and ``history_prefix`` ``(E, H-1, n, obs_dim)``: the role encoder's
   observation window is rebuilt from the stored ``obs`` plus the ``H - 1`` observations that
-  preceded the rollout, so no window is stored per step.
+  preceded the rollout, so no window is stored per step;
+* ``role_state`` ``(T, E, n, hidden)``, instead of the window when the role encoder carries its
+  GRU state (``role_memory="recurrent"``): the state each step started from.
 
 Everything lives in preallocated numpy arrays; there are no per-step Python objects.
 """
@@ -39,7 +41,7 @@ class RPMATRolloutSamples(NamedTuple):
     orders: th.Tensor  # (B, n) long
     old_order_log_probs: th.Tensor  # (B,)
     role_noise: th.Tensor | None  # (B, n, d)
-    history: th.Tensor | None  # (B, H, n, obs_dim), right-aligned
+    history: th.Tensor | None  # (B, H, n, obs_dim), right-aligned; recurrent roles: (B, 1, n, hidden)
     history_length: th.Tensor | None  # (B,)
 
 
@@ -48,6 +50,7 @@ class RPMATRolloutBuffer(DictRolloutBuffer):
 
     :param history_len: role-encoder window ``H`` (0 when the policy has no role encoder)
     :param role_dim: per-agent size of the stored role noise (0 when there is none)
+    :param role_state_dim: per-agent size of the stored role-encoder state (0: none, e.g. a window)
     """
 
     def __init__(
@@ -61,10 +64,12 @@ class RPMATRolloutBuffer(DictRolloutBuffer):
         n_envs: int = 1,
         history_len: int = 0,
         role_dim: int = 0,
+        role_state_dim: int = 0,
     ) -> None:
         self.n_agents, self.agent_obs_dim = space_shape(observation_space["obs"])
         self.history_len = history_len
         self.role_dim = role_dim
+        self.role_state_dim = role_state_dim
         self.discrete = isinstance(action_space, spaces.MultiDiscrete)
         super().__init__(buffer_size, observation_space, action_space, device, gae_lambda, gamma, n_envs)
 
@@ -80,6 +85,8 @@ class RPMATRolloutBuffer(DictRolloutBuffer):
         self.order_log_probs = np.zeros(shape[:2], dtype=np.float32)
         self.role_noise = np.zeros((*shape, self.role_dim), dtype=np.float32) if self.role_dim else None
         self.history_length = np.zeros(shape[:2], dtype=np.int64)
+        state_dim = self.role_state_dim
+        self.role_state = np.zeros((*shape, state_dim), dtype=np.float32) if state_dim else None
         self.history_prefix = np.zeros(
             (self.n_envs, max(self.history_len - 1, 0), self.n_agents, self.agent_obs_dim), dtype=np.float32
         )
@@ -106,6 +113,7 @@ class RPMATRolloutBuffer(DictRolloutBuffer):
         order_log_prob: th.Tensor,
         role_noise: th.Tensor | None,
         history_length: th.Tensor | None,
+        role_state: th.Tensor | None = None,
     ) -> None:
         """Store one step of ``n_envs`` transitions (tensors are the policy's ActOutput fields)."""
         pos = self.pos
@@ -122,6 +130,8 @@ class RPMATRolloutBuffer(DictRolloutBuffer):
             self.role_noise[pos] = role_noise.cpu().numpy()
         if history_length is not None:
             self.history_length[pos] = history_length.cpu().numpy()
+        if self.role_state is not None and role_state is not None:
+            self.role_state[pos] = role_state.cpu().numpy()
         self.pos += 1
         if self.pos == self.buffer_size:
             self.full = True
@@ -171,7 +181,7 @@ class RPMATRolloutBuffer(DictRolloutBuffer):
             for key, obs in self.observations.items():
                 self.observations[key] = self.swap_and_flatten(obs)
             for name in ("actions", "agent_values", "agent_log_probs", "agent_advantages", "agent_returns",
-                         "orders", "order_log_probs", "history_length", "role_noise"):
+                         "orders", "order_log_probs", "history_length", "role_noise", "role_state"):
                 if getattr(self, name) is not None:
                     setattr(self, name, self.swap_and_flatten(getattr(self, name)))
             self.generator_ready = True
@@ -195,6 +205,9 @@ class RPMATRolloutBuffer(DictRolloutBuffer):
         history = history_length = None
         if self.history_len:
             history = self.to_torch(self._history_windows(batch_inds))
+        if self.role_state is not None:
+            history = self.to_torch(self.role_state[batch_inds]).unsqueeze(1)
+        if self.history_len or self.role_state is not None:
             history_length = th.as_tensor(self.history_length[batch_inds].reshape(-1), device=self.device)
         return RPMATRolloutSamples(
             observations={key: self.to_torch(obs[batch_inds]) for key, obs in self.observations.items()},

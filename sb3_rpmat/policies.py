@@ -36,6 +36,7 @@ from sb3_rpmat.nn.role_encoder import RoleEncoder, RoleOutput
 
 ORDER_MODES = ("learned", "fixed", "random")
 ROLE_MODES = ("learned", "agent_id", "random", "none")
+ROLE_MEMORIES = ("window", "recurrent")
 TensorDict = dict[str, th.Tensor]
 
 
@@ -80,7 +81,11 @@ class RPMATPolicy(ActorCriticPolicy):
         ``"none"`` (scores from ``o_hat`` only, PMAT)
     :param n_roles: number of role prototypes ``d``
     :param role_hidden: GRU / prototype size
-    :param history_len: observations the role encoder sees (current one included)
+    :param history_len: observations the role encoder sees (current one included), ``role_memory="window"``
+    :param role_memory: ``"window"``: the role GRU reruns over the last ``history_len`` observations
+        at every step (the default); ``"recurrent"``: its state is carried through the episode, one
+        GRU step per env step (``history_len`` times cheaper; training back-propagates through that
+        one step, see :mod:`sb3_rpmat.nn.role_encoder`)
     :param gumbel_tau: Gumbel-Softmax temperature (Eq 5)
     :param score_scale: Plackett-Luce logits are ``score_scale * S``; 1 is the paper's Eq 10-11
     :param decode: ``"cache"`` (incremental decoding) or ``"recompute"`` (MAT-style full prefix)
@@ -100,6 +105,7 @@ class RPMATPolicy(ActorCriticPolicy):
         n_roles: int = 4,
         role_hidden: int = 64,
         history_len: int = 8,
+        role_memory: str = "window",
         gumbel_tau: float = 1.0,
         score_scale: float = 1.0,
         decode: str = "cache",
@@ -119,11 +125,14 @@ class RPMATPolicy(ActorCriticPolicy):
             raise ValueError(f"roles={roles!r} only shape a learned order; use roles='none' with order={order!r}")
         if history_len < 1:
             raise ValueError(f"history_len must be >= 1, got {history_len}")
+        if role_memory not in ROLE_MEMORIES:
+            raise ValueError(f"role_memory must be one of {ROLE_MEMORIES}, got {role_memory!r}")
         if decode not in ("cache", "recompute"):
             raise ValueError(f"decode must be 'cache' or 'recompute', got {decode!r}")
         self.n_embd, self.n_head, self.n_block = n_embd, n_head, n_block
         self.order_mode, self.role_mode = order, roles
         self.n_roles, self.role_hidden, self.history_len = n_roles, role_hidden, history_len
+        self.role_memory = role_memory
         self.gumbel_tau, self.score_scale, self.decode = gumbel_tau, score_scale, decode
         super().__init__(
             observation_space,
@@ -143,6 +152,21 @@ class RPMATPolicy(ActorCriticPolicy):
     @property
     def uses_history(self) -> bool:
         return self.role_mode == "learned"
+
+    @property
+    def recurrent_roles(self) -> bool:
+        """The role encoder carries a GRU state (``role_memory="recurrent"``) instead of a window."""
+        return self.uses_history and self.role_memory == "recurrent"
+
+    @property
+    def window_len(self) -> int:
+        """Observation window the rollout buffer must rebuild (0: none, or a carried state instead)."""
+        return self.history_len if self.uses_history and not self.recurrent_roles else 0
+
+    @property
+    def role_state_dim(self) -> int:
+        """Per-agent size of the carried role state the buffer must store (0: none)."""
+        return self.role_hidden if self.recurrent_roles else 0
 
     @property
     def role_noise_dim(self) -> int:
@@ -175,8 +199,8 @@ class RPMATPolicy(ActorCriticPolicy):
         data.update(
             n_embd=self.n_embd, n_head=self.n_head, n_block=self.n_block, order=self.order_mode,
             roles=self.role_mode, n_roles=self.n_roles, role_hidden=self.role_hidden,
-            history_len=self.history_len, gumbel_tau=self.gumbel_tau, score_scale=self.score_scale,
-            decode=self.decode,
+            history_len=self.history_len, role_memory=self.role_memory, gumbel_tau=self.gumbel_tau,
+            score_scale=self.score_scale, decode=self.decode,
         )
         return data
 
@@ -184,13 +208,17 @@ class RPMATPolicy(ActorCriticPolicy):
     def advance_history(
         self, history: th.Tensor | None, length: th.Tensor | None, obs: th.Tensor, episode_start: th.Tensor | None
     ) -> tuple[th.Tensor, th.Tensor]:
-        """Append the newest observation to a right-aligned window.
+        """Append the newest observation to a right-aligned window (or advance the carried state).
 
-        :param history: ``(batch, H, n, obs_dim)`` or ``None`` (nothing seen yet)
+        :param history: ``(batch, H, n, obs_dim)`` or ``None`` (nothing seen yet); with
+            ``role_memory="recurrent"`` the pair of role states ``(batch, 2, n, role_hidden)``:
+            before and after the newest observation
         :param length: ``(batch,)`` episode steps in the window
         :param obs: ``(batch, n, obs_dim)`` the observation just received
         :param episode_start: ``(batch,)`` bool, True where ``obs`` starts an episode
         """
+        if self.recurrent_roles:
+            return self._advance_state(history, length, obs, episode_start)
         batch = obs.shape[0]
         if history is None or length is None:
             history = obs.new_zeros(batch, self.history_len, self.n_agents, self.obs_dim)
@@ -200,6 +228,28 @@ class RPMATPolicy(ActorCriticPolicy):
         if episode_start is not None:
             length = th.where(episode_start.bool(), th.ones_like(length), length)
         return history, length
+
+    @th.no_grad()
+    def _advance_state(
+        self, states: th.Tensor | None, length: th.Tensor | None, obs: th.Tensor, episode_start: th.Tensor | None
+    ) -> tuple[th.Tensor, th.Tensor]:
+        assert self.role_encoder is not None
+        batch = obs.shape[0]
+        if states is None or length is None:
+            h_prev = obs.new_zeros(batch, self.n_agents, self.role_hidden)
+            length = th.zeros(batch, dtype=th.long, device=obs.device)
+        else:
+            h_prev = states[:, -1]
+        length = (length + 1).clamp_max(2)  # >= 2: the state before this step is real
+        if episode_start is not None:
+            start = episode_start.bool()
+            h_prev = th.where(start.view(-1, 1, 1), th.zeros_like(h_prev), h_prev)
+            length = th.where(start, th.ones_like(length), length)
+        return th.stack([h_prev, self.role_encoder.step(obs, h_prev)], dim=1), length
+
+    def stored_role_state(self, history: th.Tensor | None) -> th.Tensor | None:
+        """What the rollout buffer keeps to replay the role encoder: the state before the step."""
+        return history[:, 0] if self.recurrent_roles and history is not None else None
 
     # the model ---------------------------------------------------------------------------------
     def _role_vectors(
@@ -225,10 +275,17 @@ class RPMATPolicy(ActorCriticPolicy):
                 return g, None, None
             return role_noise, None, role_noise
         assert self.role_encoder is not None
-        if history is None or length is None:  # only the current observation is known
-            history = agent_obs.unsqueeze(1)
-            length = th.ones(agent_obs.shape[0], dtype=th.long, device=agent_obs.device)
-        role = self.role_encoder(history, length)
+        if self.recurrent_roles:
+            # history[:, 0]: the state the step started from (a pair at rollout, stored in the buffer)
+            if history is None or length is None:  # nothing before this observation
+                history = agent_obs.new_zeros(agent_obs.shape[0], 1, self.n_agents, self.role_hidden)
+                length = th.ones(agent_obs.shape[0], dtype=th.long, device=agent_obs.device)
+            role = self.role_encoder.recurrent(agent_obs, history[:, 0], length)
+        else:
+            if history is None or length is None:  # only the current observation is known
+                history = agent_obs.unsqueeze(1)
+                length = th.ones(agent_obs.shape[0], dtype=th.long, device=agent_obs.device)
+            role = self.role_encoder(history, length)
         if role_noise is None and sample:
             role_noise = sample_gumbel(role.logits)
         return self.role_encoder.assign(role.logits, role_noise), role, role_noise
@@ -268,7 +325,9 @@ class RPMATPolicy(ActorCriticPolicy):
         """Rollout step: sample (or pick greedily) roles, an order and the actions.
 
         :param obs: joint observation tensors
-        :param history: ``(batch, H, n, obs_dim)`` right-aligned observation window (role encoder)
+        :param history: what :meth:`advance_history` returned: the right-aligned observation
+            window ``(batch, H, n, obs_dim)``, or the role states ``(batch, 2, n, role_hidden)``
+            with ``role_memory="recurrent"``
         :param length: ``(batch,)`` episode steps inside the window
         :param deterministic: greedy order, noise-free roles, mean / argmax actions
         """

@@ -4,16 +4,17 @@ Every name maps to one algorithm class, one policy class and the keyword argumen
 variant, so that ``train.py --algo NAME`` and :func:`make_model` treat all of them alike. The
 variants of the transformer are settings of the same :class:`~sb3_rpmat.policies.RPMATPolicy`:
 
-============== =========== =========== ===============================================
-name           order       roles       paper
-============== =========== =========== ===============================================
-rpmat          learned     learned     RPMAT (role encoder + RGCA + Plackett-Luce)
-pmat           learned     none        PMAT: scores from the observation encoding only
-rpmat_fix      learned     agent_id    RPMAT-Fix: static one-hot ids as role vectors
-rpmat_random   learned     random      RPMAT-Random: random role vectors every step
-mat            fixed       none        MAT: agents act in index order
-mat_random     random      none        MAT-Random: a uniformly random order every step
-============== =========== =========== ===============================================
+=============== =========== =========== ========================================================
+name            order       roles       paper
+=============== =========== =========== ========================================================
+rpmat           learned     learned     RPMAT (role encoder + RGCA + Plackett-Luce)
+rpmat_recurrent learned     learned     RPMAT, the role GRU's state carried through the episode
+pmat            learned     none        PMAT: scores from the observation encoding only
+rpmat_fix       learned     agent_id    RPMAT-Fix: static one-hot ids as role vectors
+rpmat_random    learned     random      RPMAT-Random: random role vectors every step
+mat             fixed       none        MAT: agents act in index order
+mat_random      random      none        MAT-Random: a uniformly random order every step
+=============== =========== =========== ========================================================
 """
 
 from __future__ import annotations
@@ -64,6 +65,9 @@ _TRANSFORMER: dict[str, Any] = dict(algo="sb3_rpmat.rpmat:RPMAT", policy="sb3_rp
 ALGOS: dict[str, AlgoSpec] = {
     "rpmat": AlgoSpec(**_TRANSFORMER, policy_kwargs=dict(order="learned", roles="learned"), learns_order=True,
                       description="RPMAT: role encoder + RGCA priority + Plackett-Luce order"),
+    "rpmat_recurrent": AlgoSpec(**_TRANSFORMER, policy_kwargs=dict(order="learned", roles="learned",
+                                                                   role_memory="recurrent"), learns_order=True,
+                                description="RPMAT with a recurrent role memory (one GRU step per env step)"),
     "pmat": AlgoSpec(**_TRANSFORMER, policy_kwargs=dict(order="learned", roles="none"), learns_order=True,
                      description="PMAT: learned order from observation encodings only"),
     "rpmat_fix": AlgoSpec(**_TRANSFORMER, policy_kwargs=dict(order="learned", roles="agent_id"), learns_order=True,

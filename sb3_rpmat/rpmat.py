@@ -117,8 +117,9 @@ class RPMAT(PPO):
             gamma=self.gamma,
             gae_lambda=self.gae_lambda,
             n_envs=self.n_envs,
-            history_len=self.policy.history_len if self.policy.uses_history else 0,
+            history_len=self.policy.window_len,
             role_dim=self.policy.role_noise_dim,
+            role_state_dim=self.policy.role_state_dim,
         )
 
     def _excluded_save_params(self) -> list[str]:
@@ -159,7 +160,7 @@ class RPMAT(PPO):
         assert self._last_episode_starts is not None
         self.policy.set_training_mode(False)
         rollout_buffer.reset()
-        if self._history is not None:
+        if self._history is not None and self.policy.window_len:
             rollout_buffer.set_history_prefix(self._history[:, :-1].cpu().numpy())
         callback.on_rollout_start()
         n_agents = self.policy.n_agents
@@ -186,6 +187,7 @@ class RPMAT(PPO):
                 self._last_obs,  # type: ignore[arg-type]
                 actions, agent_rewards, self._last_episode_starts, out.agent_values, out.agent_log_probs,
                 out.order, out.order_log_prob, out.role_noise, self._history_length,
+                self.policy.stored_role_state(self._history),
             )
             self._last_obs = new_obs  # type: ignore[assignment]
             self._last_episode_starts = dones

@@ -11,6 +11,15 @@ that the episode's part starts at position 0 and the GRU runs from a zero state:
 at episode boundaries. The same window can be rebuilt exactly from the rollout buffer, so
 training sees the role logits the rollout saw.
 
+Recurrent memory (``RPMATPolicy(role_memory="recurrent")``, an option, not the paper's default
+here): instead of rerunning the GRU over an ``H``-step window at every step, its hidden state
+is carried through the whole episode (reset at episode starts) and advanced by one GRU step per
+env step, :meth:`RoleEncoder.step`. The rollout buffer stores the state each step started from,
+so training recomputes the role logits exactly with one GRU step per sample; gradients reach
+that one step only (truncated back-propagation through time of length 1). It is ``H`` times
+cheaper and remembers further back than the window; what it gives up is the gradient through
+earlier steps.
+
 Regularisers: ``L_distinct`` (Eq 6) pushes prototypes apart. The paper's negative squared
 distance is unbounded below, so here the prototypes are L2-normalised (distances lie in [0, 4]).
 ``L_consist`` (Eq 7) is ``KL(P_{t-1} || P_t)`` between the role distributions at the last two
@@ -92,6 +101,25 @@ class RoleEncoder(nn.Module):
         logits = (z_now @ protos.T).view(batch, n_agents, self.n_roles)  # L = Z_traj . Z_Phi^T
         prev_logits = (z_prev @ protos.T).view(batch, n_agents, self.n_roles)
         return RoleOutput(logits, prev_logits, length)
+
+    def step(self, obs: th.Tensor, h_prev: th.Tensor) -> th.Tensor:
+        """One GRU step per agent (recurrent memory): ``(batch, n, obs_dim)``, ``(batch, n, hidden)`` -> ``h_t``."""
+        batch, n_agents, _ = obs.shape
+        x = self.input(obs).reshape(batch * n_agents, 1, -1)
+        out, _ = self.gru(x, h_prev.reshape(1, batch * n_agents, -1).contiguous())
+        return out.view(batch, n_agents, -1)
+
+    def recurrent(self, obs: th.Tensor, h_prev: th.Tensor, length: th.Tensor) -> RoleOutput:
+        """Role logits from the carried GRU state (recurrent memory).
+
+        :param obs: ``(batch, n, obs_dim)`` the current observation
+        :param h_prev: ``(batch, n, hidden)`` the state after the previous step of the episode (zeros
+            at its first step)
+        :param length: ``(batch,)`` episode steps so far, counting this one (>= 2: ``h_prev`` is real)
+        """
+        protos = self.prototypes()
+        logits = self.step(obs, h_prev) @ protos.T  # L = Z_traj . Z_Phi^T
+        return RoleOutput(logits, h_prev @ protos.T, length)
 
     def assign(self, logits: th.Tensor, gumbel_noise: th.Tensor | None) -> th.Tensor:
         """Role assignment vector ``g`` (Eq 5). ``gumbel_noise=None`` gives the noise-free softmax."""

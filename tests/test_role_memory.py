@@ -1,0 +1,115 @@
+"""The role encoder's recurrent memory (``role_memory="recurrent"``): same numbers as the window
+inside it, exact replay in training, resets at episode starts, checkpoints."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+from conftest import TEST_ENVS
+from stable_baselines3 import PPO
+from stable_baselines3.common.vec_env import DummyVecEnv
+from test_rpmat import _episode_actions, _grad_norm, small_model
+
+from sb3_rpmat import RPMAT
+from sb3_rpmat.nn.role_encoder import RoleEncoder
+
+RECURRENT = dict(policy_kwargs=dict(role_memory="recurrent"))
+
+
+@pytest.mark.parametrize("env_kind", ["discrete", "continuous"])
+def test_first_minibatch_ratios_are_one(env_kind):
+    model = small_model("rpmat", env_kind, n_epochs=1, **RECURRENT)
+    model.learn(32)
+    assert model.rollout_buffer.role_state is not None and model.rollout_buffer.history_len == 0
+    assert max(model.first_minibatch_deviation.values()) <= 1e-5, model.first_minibatch_deviation
+
+
+def test_one_step_per_observation_equals_the_window_gru():
+    """Inside an episode shorter than the window the carried state is the window's GRU output."""
+    th.manual_seed(0)
+    encoder = RoleEncoder(obs_dim=6, n_roles=3, hidden=16)
+    steps = th.randn(2, 5, 4, 6)  # (batch, time, n_agents, obs_dim), one episode from t = 0
+    h = th.zeros(2, 4, 16)
+    for t in range(5):
+        length = th.full((2,), t + 1)
+        carried = encoder.recurrent(steps[:, t], h, length)
+        window = encoder(steps[:, : t + 1], length)
+        th.testing.assert_close(carried.logits, window.logits, atol=1e-5, rtol=0)
+        if t:
+            th.testing.assert_close(carried.prev_logits, window.prev_logits, atol=1e-5, rtol=0)
+        h = encoder.step(steps[:, t], h)
+
+
+def test_policy_matches_window_mode_until_the_window_slides():
+    """Same weights, same observations: both memories give the same roles and orders for H steps."""
+    window = small_model("rpmat", policy_kwargs=dict(history_len=4))
+    carried = small_model("rpmat", policy_kwargs=dict(history_len=4, role_memory="recurrent"))
+    carried.policy.load_state_dict(window.policy.state_dict())
+    th.manual_seed(3)
+    n = window.policy.n_agents
+    obs = {"obs": th.randn(6, 1, n, window.policy.obs_dim)}
+    states = {"window": (None, None), "carried": (None, None)}
+    logits = {}
+    for t in range(6):
+        step = {**obs, "obs": obs["obs"][t]}
+        start = th.tensor([t == 0])
+        for name, model in (("window", window), ("carried", carried)):
+            hist, length = model.policy.advance_history(*states[name], step["obs"], start)
+            states[name] = (hist, length)
+            _, role, _ = model.policy._role_vectors(step, hist, length, None, sample=False)
+            logits[name] = role.logits
+        if t < 4:
+            th.testing.assert_close(logits["carried"], logits["window"], atol=1e-5, rtol=0)
+    assert not th.allclose(logits["carried"], logits["window"], atol=1e-4)  # the window forgot t = 0, 1
+
+
+def test_state_resets_at_episode_start_and_buffer_keeps_the_step_start_state():
+    model = small_model("rpmat", n_epochs=1, n_envs=1, batch_size=16, **RECURRENT)
+    policy = model.policy
+    obs = th.randn(1, policy.n_agents, policy.obs_dim)
+    fresh, _ = policy.advance_history(None, None, obs, th.tensor([True]))
+    mid, _ = policy.advance_history(fresh, th.tensor([1]), obs, th.tensor([False]))
+    again, length = policy.advance_history(mid, th.tensor([2]), obs, th.tensor([True]))
+    assert th.equal(fresh[:, 0], th.zeros_like(fresh[:, 0]))
+    th.testing.assert_close(mid[:, 0], fresh[:, 1])  # each step starts from the previous one's state
+    assert th.equal(again, fresh) and int(length[0]) == 1
+    model.learn(16)
+    buffer = model.rollout_buffer
+    state = buffer.role_state.reshape(16, policy.n_agents, -1)  # flattened env-major; one env
+    starts = buffer.episode_starts.reshape(16)
+    assert np.all(state[starts > 0.5] == 0) and np.all(np.abs(state[starts < 0.5]).sum(-1) > 0)
+    # the state replaces the window: n * hidden float32 per step, no observation prefix
+    assert buffer.role_state.nbytes / 16 == policy.n_agents * policy.role_hidden * 4
+    assert buffer.history_prefix.nbytes == 0 and not hasattr(buffer, "_window_source")
+
+
+def test_rank_and_role_losses_reach_the_gru():
+    model = small_model("rpmat", **RECURRENT)
+    model.learn(32)
+    batch = next(model.rollout_buffer.get(32))
+    assert batch.history.shape[1:] == (1, model.policy.n_agents, model.policy.role_hidden)
+    for name in ("rank_loss", "consist_loss"):
+        model.policy.zero_grad()
+        model.compute_losses(batch, 0.2, None, 0.2)[name].backward()
+        assert _grad_norm(model.policy.role_encoder.gru) > 0, name
+
+
+def test_checkpoint_keeps_the_memory_mode(tmp_path):
+    model = small_model("rpmat", "continuous", **RECURRENT)
+    model.learn(32)
+    model.save(tmp_path / "model.zip")
+    env = TEST_ENVS["continuous"]()
+    expected = _episode_actions(model, env, seed=2)
+    for loader in (RPMAT.load, PPO.load):
+        loaded = loader(tmp_path / "model.zip", device="cpu")
+        assert loaded.policy.role_memory == "recurrent"
+        np.testing.assert_allclose(_episode_actions(loaded, env, seed=2), expected, atol=1e-6)
+    resumed = RPMAT.load(tmp_path / "model.zip", env=DummyVecEnv([TEST_ENVS["continuous"]] * 2), device="cpu")
+    resumed.learn(32, reset_num_timesteps=False)
+    assert max(resumed.first_minibatch_deviation.values()) <= 1e-5
+
+
+def test_unknown_memory_is_refused():
+    with pytest.raises(ValueError, match="role_memory must be one of"):
+        small_model("rpmat", policy_kwargs=dict(role_memory="lstm"))
