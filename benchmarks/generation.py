@@ -3,9 +3,10 @@
 One call is ``RPMATPolicy.act`` on a batch of joint observations: encoder, role encoder (GRU over
 a full ``history_len`` window; one GRU step for ``rpmat_recurrent``), RGCA scores, Plackett-Luce
 order and the autoregressive decoder (the MAT preset has a fixed order and no role encoder or
-scorer). The two decoding modes of the same weights take turns in interleaved rounds (``decode="cache"``: keys/values kept, one token per
-position; ``decode="recompute"``: the decoder rerun on the whole prefix at every position, as
-the official MAT does). Sizes are ant8x1's (obs 40, act 1, n_embd 64, 1 block, 1 head);
+scorer). The two decoding modes of the same weights take turns in interleaved rounds
+(``decode="cache"``: keys/values kept, one token per position; ``decode="recompute"``: the decoder
+rerun on the whole prefix at every position, as the official MAT does).
+Sizes are ant8x1's (obs 40, act 1, n_embd 64, 1 block, 1 head);
 observations are synthetic tensors with the joint env's keys, so any ``n_agents`` works.
 
     python benchmarks/generation.py              # n = 8, 32; batch 8 and 40; ~1 min
