@@ -11,8 +11,11 @@ storage and flattening) with the fields the order and the role encoder need:
 * ``history_length`` ``(T, E)`` and ``history_prefix`` ``(E, H-1, n, obs_dim)``: the role encoder's
   observation window is rebuilt from the stored ``obs`` plus the ``H - 1`` observations that
   preceded the rollout, so no window is stored per step;
-* ``role_state`` ``(T, E, n, hidden)``, instead of the window when the role encoder carries its
-  GRU state (``role_memory="recurrent"``): the state each step started from.
+* ``role_state`` ``(T, E, n, hidden)`` when the role encoder carries its GRU state
+  (``role_memory="recurrent"``): the state each step started from. Its windows are rebuilt from
+  this rollout's steps only (``history_length`` is cut at the rollout's first step) and carry
+  the states beside the observations, so training can rerun the GRU from the state stored before
+  the window's first step.
 
 Everything lives in preallocated numpy arrays; there are no per-step Python objects.
 """
@@ -41,7 +44,7 @@ class RPMATRolloutSamples(NamedTuple):
     orders: th.Tensor  # (B, n) long
     old_order_log_probs: th.Tensor  # (B,)
     role_noise: th.Tensor | None  # (B, n, d)
-    history: th.Tensor | None  # (B, H, n, obs_dim), right-aligned; recurrent roles: (B, 1, n, hidden)
+    history: th.Tensor | None  # (B, H, n, obs_dim), right-aligned; recurrent roles: (B, H, n, obs_dim + hidden)
     history_length: th.Tensor | None  # (B,)
 
 
@@ -175,8 +178,12 @@ class RPMATRolloutBuffer(DictRolloutBuffer):
             # window source: for env e, [prefix_e ; obs[:, e]] laid out env-major
             if self.history_len:
                 steps = np.swapaxes(self.observations["obs"], 0, 1)  # (E, T, n, d)
-                self._window_source = np.concatenate([self.history_prefix, steps], axis=1).reshape(
-                    -1, self.n_agents, self.agent_obs_dim
+                prefix = self.history_prefix
+                if self.role_state is not None:  # [obs ; state before the step]; the prefix is never read
+                    steps = np.concatenate([steps, np.swapaxes(self.role_state, 0, 1)], axis=-1)
+                    prefix = np.zeros((*prefix.shape[:-1], steps.shape[-1]), dtype=np.float32)
+                self._window_source = np.concatenate([prefix, steps], axis=1).reshape(
+                    -1, self.n_agents, steps.shape[-1]
                 )
             for key, obs in self.observations.items():
                 self.observations[key] = self.swap_and_flatten(obs)
@@ -196,7 +203,7 @@ class RPMATRolloutBuffer(DictRolloutBuffer):
         env, step = np.divmod(batch_inds, self.buffer_size)
         first = env * (self.buffer_size + self.history_len - 1) + step
         rows = first[:, None] + np.arange(self.history_len)[None, :]
-        return self._window_source[rows]  # (B, H, n, d)
+        return self._window_source[rows]  # (B, H, n, d) (d + hidden with carried role states)
 
     def _get_samples(self, batch_inds: np.ndarray, env=None) -> RPMATRolloutSamples:  # type: ignore[override]
         actions = self.actions[batch_inds].reshape(len(batch_inds), self.n_agents, -1)
@@ -205,10 +212,10 @@ class RPMATRolloutBuffer(DictRolloutBuffer):
         history = history_length = None
         if self.history_len:
             history = self.to_torch(self._history_windows(batch_inds))
-        if self.role_state is not None:
-            history = self.to_torch(self.role_state[batch_inds]).unsqueeze(1)
-        if self.history_len or self.role_state is not None:
-            history_length = th.as_tensor(self.history_length[batch_inds].reshape(-1), device=self.device)
+            length = self.history_length[batch_inds].reshape(-1)
+            if self.role_state is not None:  # the carried state is exact from the rollout's first step on
+                length = np.minimum(length, batch_inds % self.buffer_size + 1)
+            history_length = th.as_tensor(length, device=self.device)
         return RPMATRolloutSamples(
             observations={key: self.to_torch(obs[batch_inds]) for key, obs in self.observations.items()},
             actions=actions_t,

@@ -32,7 +32,7 @@ from sb3_rpmat.distributions import PlackettLuce
 from sb3_rpmat.nn.decoder import OrderedDecoder
 from sb3_rpmat.nn.encoder import MATEncoder
 from sb3_rpmat.nn.rgca import RGCA, ObservationScorer
-from sb3_rpmat.nn.role_encoder import RoleEncoder, RoleOutput
+from sb3_rpmat.nn.role_encoder import RoleEncoder, RoleOutput, left_align
 
 ORDER_MODES = ("learned", "fixed", "random")
 ROLE_MODES = ("learned", "agent_id", "random", "none")
@@ -84,8 +84,8 @@ class RPMATPolicy(ActorCriticPolicy):
     :param history_len: observations the role encoder sees (current one included), ``role_memory="window"``
     :param role_memory: ``"window"``: the role GRU reruns over the last ``history_len`` observations
         at every step (the default); ``"recurrent"``: its state is carried through the episode, one
-        GRU step per env step (``history_len`` times cheaper; training back-propagates through that
-        one step, see :mod:`sb3_rpmat.nn.role_encoder`)
+        GRU step per env step when acting, and training back-propagates through the last
+        ``history_len`` steps (see :mod:`sb3_rpmat.nn.role_encoder`)
     :param gumbel_tau: Gumbel-Softmax temperature (Eq 5)
     :param score_scale: Plackett-Luce logits are ``score_scale * S``; 1 is the paper's Eq 10-11
     :param decode: ``"cache"`` (incremental decoding) or ``"recompute"`` (MAT-style full prefix)
@@ -160,8 +160,8 @@ class RPMATPolicy(ActorCriticPolicy):
 
     @property
     def window_len(self) -> int:
-        """Observation window the rollout buffer must rebuild (0: none, or a carried state instead)."""
-        return self.history_len if self.uses_history and not self.recurrent_roles else 0
+        """Observation window the rollout buffer must rebuild (0: no role encoder)."""
+        return self.history_len if self.uses_history else 0
 
     @property
     def role_state_dim(self) -> int:
@@ -211,8 +211,8 @@ class RPMATPolicy(ActorCriticPolicy):
         """Append the newest observation to a right-aligned window (or advance the carried state).
 
         :param history: ``(batch, H, n, obs_dim)`` or ``None`` (nothing seen yet); with
-            ``role_memory="recurrent"`` the pair of role states ``(batch, 2, n, role_hidden)``:
-            before and after the newest observation
+            ``role_memory="recurrent"`` ``(batch, H, n, obs_dim + role_hidden)``: each step's
+            observation and the role state before it
         :param length: ``(batch,)`` episode steps in the window
         :param obs: ``(batch, n, obs_dim)`` the observation just received
         :param episode_start: ``(batch,)`` bool, True where ``obs`` starts an episode
@@ -231,25 +231,28 @@ class RPMATPolicy(ActorCriticPolicy):
 
     @th.no_grad()
     def _advance_state(
-        self, states: th.Tensor | None, length: th.Tensor | None, obs: th.Tensor, episode_start: th.Tensor | None
+        self, history: th.Tensor | None, length: th.Tensor | None, obs: th.Tensor, episode_start: th.Tensor | None
     ) -> tuple[th.Tensor, th.Tensor]:
         assert self.role_encoder is not None
         batch = obs.shape[0]
-        if states is None or length is None:
-            h_prev = obs.new_zeros(batch, self.n_agents, self.role_hidden)
+        if history is None or length is None:
+            history = obs.new_zeros(batch, self.history_len, self.n_agents, self.obs_dim + self.role_hidden)
             length = th.zeros(batch, dtype=th.long, device=obs.device)
-        else:
-            h_prev = states[:, -1]
-        length = (length + 1).clamp_max(2)  # >= 2: the state before this step is real
+            h_prev = obs.new_zeros(batch, self.n_agents, self.role_hidden)
+        else:  # the state after the previous step: one GRU step from the state before it
+            newest = history[:, -1]
+            h_prev = self.role_encoder.step(newest[..., : self.obs_dim], newest[..., self.obs_dim :])
+        length = (length + 1).clamp_max(self.history_len)
         if episode_start is not None:
             start = episode_start.bool()
             h_prev = th.where(start.view(-1, 1, 1), th.zeros_like(h_prev), h_prev)
             length = th.where(start, th.ones_like(length), length)
-        return th.stack([h_prev, self.role_encoder.step(obs, h_prev)], dim=1), length
+        entry = th.cat([obs, h_prev], dim=-1).unsqueeze(1)
+        return th.cat([history[:, 1:], entry], dim=1), length
 
     def stored_role_state(self, history: th.Tensor | None) -> th.Tensor | None:
-        """What the rollout buffer keeps to replay the role encoder: the state before the step."""
-        return history[:, 0] if self.recurrent_roles and history is not None else None
+        """What the rollout buffer keeps besides the observations: the role state before the step."""
+        return history[:, -1, :, self.obs_dim :] if self.recurrent_roles and history is not None else None
 
     # the model ---------------------------------------------------------------------------------
     def _role_vectors(
@@ -259,8 +262,14 @@ class RPMATPolicy(ActorCriticPolicy):
         length: th.Tensor | None,
         role_noise: th.Tensor | None,
         sample: bool,
+        incremental: bool = False,
     ) -> tuple[th.Tensor | None, RoleOutput | None, th.Tensor | None]:
-        """Role vectors ``g`` for RGCA, the role encoder's output and the noise to store."""
+        """Role vectors ``g`` for RGCA, the role encoder's output and the noise to store.
+
+        ``incremental``: with the recurrent memory, advance the carried state by one GRU step
+        (acting) instead of rerunning the window from its stored start state (training); both give
+        the same numbers on a window the rollout filled.
+        """
         agent_obs = obs["obs"]
         if self.role_mode == "none":
             return None, None, None
@@ -275,12 +284,13 @@ class RPMATPolicy(ActorCriticPolicy):
                 return g, None, None
             return role_noise, None, role_noise
         assert self.role_encoder is not None
-        if self.recurrent_roles:
-            # history[:, 0]: the state the step started from (a pair at rollout, stored in the buffer)
-            if history is None or length is None:  # nothing before this observation
-                history = agent_obs.new_zeros(agent_obs.shape[0], 1, self.n_agents, self.role_hidden)
-                length = th.ones(agent_obs.shape[0], dtype=th.long, device=agent_obs.device)
-            role = self.role_encoder.recurrent(agent_obs, history[:, 0], length)
+        if self.recurrent_roles and history is not None and length is not None:
+            d = self.obs_dim
+            if incremental:  # acting: one GRU step from the carried state
+                role = self.role_encoder.recurrent(agent_obs, history[:, -1, :, d:], length)
+            else:  # training: rerun the window from the state stored before its first step
+                h0 = left_align(history[..., d:], length.clamp(1, history.shape[1]))[:, 0]
+                role = self.role_encoder(history[..., :d], length, h0)
         else:
             if history is None or length is None:  # only the current observation is known
                 history = agent_obs.unsqueeze(1)

@@ -160,7 +160,7 @@ class RPMAT(PPO):
         assert self._last_episode_starts is not None
         self.policy.set_training_mode(False)
         rollout_buffer.reset()
-        if self._history is not None and self.policy.window_len:
+        if self._history is not None and not self.policy.recurrent_roles:
             rollout_buffer.set_history_prefix(self._history[:, :-1].cpu().numpy())
         callback.on_rollout_start()
         n_agents = self.policy.n_agents

@@ -6,12 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch as th
-from conftest import TEST_ENVS
+from conftest import TEST_ENVS, make_toy_reach
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import DummyVecEnv
 from test_rpmat import _episode_actions, _grad_norm, small_model
 
-from sb3_rpmat import RPMAT
+from sb3_rpmat import RPMAT, make_model
 from sb3_rpmat.nn.role_encoder import RoleEncoder
 
 RECURRENT = dict(policy_kwargs=dict(role_memory="recurrent"))
@@ -21,7 +21,7 @@ RECURRENT = dict(policy_kwargs=dict(role_memory="recurrent"))
 def test_first_minibatch_ratios_are_one(env_kind):
     model = small_model("rpmat", env_kind, n_epochs=1, **RECURRENT)
     model.learn(32)
-    assert model.rollout_buffer.role_state is not None and model.rollout_buffer.history_len == 0
+    assert model.rollout_buffer.role_state is not None
     assert max(model.first_minibatch_deviation.values()) <= 1e-5, model.first_minibatch_deviation
 
 
@@ -67,28 +67,53 @@ def test_policy_matches_window_mode_until_the_window_slides():
 def test_state_resets_at_episode_start_and_buffer_keeps_the_step_start_state():
     model = small_model("rpmat", n_epochs=1, n_envs=1, batch_size=16, **RECURRENT)
     policy = model.policy
-    obs = th.randn(1, policy.n_agents, policy.obs_dim)
+    d = policy.obs_dim
+    obs = th.randn(1, policy.n_agents, d)
     fresh, _ = policy.advance_history(None, None, obs, th.tensor([True]))
     mid, _ = policy.advance_history(fresh, th.tensor([1]), obs, th.tensor([False]))
     again, length = policy.advance_history(mid, th.tensor([2]), obs, th.tensor([True]))
-    assert th.equal(fresh[:, 0], th.zeros_like(fresh[:, 0]))
-    th.testing.assert_close(mid[:, 0], fresh[:, 1])  # each step starts from the previous one's state
-    assert th.equal(again, fresh) and int(length[0]) == 1
+    assert th.equal(fresh[:, -1, :, d:], th.zeros(1, policy.n_agents, policy.role_hidden))
+    th.testing.assert_close(mid[:, -1, :, d:], policy.role_encoder.step(obs, fresh[:, -1, :, d:]))
+    assert th.equal(again[:, -1], fresh[:, -1]) and int(length[0]) == 1
     model.learn(16)
     buffer = model.rollout_buffer
     state = buffer.role_state.reshape(16, policy.n_agents, -1)  # flattened env-major; one env
     starts = buffer.episode_starts.reshape(16)
     assert np.all(state[starts > 0.5] == 0) and np.all(np.abs(state[starts < 0.5]).sum(-1) > 0)
-    # the state replaces the window: n * hidden float32 per step, no observation prefix
     assert buffer.role_state.nbytes / 16 == policy.n_agents * policy.role_hidden * 4
-    assert buffer.history_prefix.nbytes == 0 and not hasattr(buffer, "_window_source")
+
+
+def test_training_windows_start_at_the_rollout_and_replay_the_carried_state():
+    """Long episodes across rollouts: windows are cut at the rollout's first step, and rerunning the
+    GRU from the stored state reproduces the logits of the one-step rollout computation."""
+    venv = DummyVecEnv([lambda: make_toy_reach(episode_length=50)])  # episodes span several rollouts
+    # learning rate 0: the weights after learn() are the ones that collected the last rollout
+    model = make_model("rpmat", venv, seed=0, n_steps=8, batch_size=8, n_epochs=1, learning_rate=0.0,
+                       policy_kwargs=dict(n_embd=32, history_len=4, role_memory="recurrent"))
+    model.learn(16)
+    buffer = model.rollout_buffer
+    batch = next(buffer.get(8))
+    # rebuild in step order from the flattened buffer (one env: flat index = step)
+    lengths = np.minimum(buffer.history_length.reshape(-1), np.arange(8) + 1)
+    policy = model.policy
+    with th.no_grad():
+        obs = {k: th.as_tensor(v) for k, v in buffer.observations.items()}
+        windows = th.as_tensor(buffer._history_windows(np.arange(8)))
+        length_t = th.as_tensor(lengths)
+        full, _, _ = policy._role_vectors(obs, windows, length_t, None, False)
+        one, _, _ = policy._role_vectors(obs, windows, length_t, None, False, incremental=True)
+    assert lengths[0] == 1 and lengths[-1] == 4 and int(buffer.history_length.reshape(-1)[0]) > 1
+    th.testing.assert_close(full, one, atol=1e-5, rtol=0)
+    assert batch.history.shape[-1] == policy.obs_dim + policy.role_hidden
+    assert max(model.first_minibatch_deviation.values()) <= 1e-5
 
 
 def test_rank_and_role_losses_reach_the_gru():
     model = small_model("rpmat", **RECURRENT)
     model.learn(32)
     batch = next(model.rollout_buffer.get(32))
-    assert batch.history.shape[1:] == (1, model.policy.n_agents, model.policy.role_hidden)
+    policy = model.policy
+    assert batch.history.shape[1:] == (policy.history_len, policy.n_agents, policy.obs_dim + policy.role_hidden)
     for name in ("rank_loss", "consist_loss"):
         model.policy.zero_grad()
         model.compute_losses(batch, 0.2, None, 0.2)[name].backward()

@@ -11,14 +11,14 @@ that the episode's part starts at position 0 and the GRU runs from a zero state:
 at episode boundaries. The same window can be rebuilt exactly from the rollout buffer, so
 training sees the role logits the rollout saw.
 
-Recurrent memory (``RPMATPolicy(role_memory="recurrent")``, an option, not the paper's default
-here): instead of rerunning the GRU over an ``H``-step window at every step, its hidden state
-is carried through the whole episode (reset at episode starts) and advanced by one GRU step per
-env step, :meth:`RoleEncoder.step`. The rollout buffer stores the state each step started from,
-so training recomputes the role logits exactly with one GRU step per sample; gradients reach
-that one step only (truncated back-propagation through time of length 1). It is ``H`` times
-cheaper and remembers further back than the window; what it gives up is the gradient through
-earlier steps.
+Recurrent memory (``RPMATPolicy(role_memory="recurrent")``, an option; the window is the
+default): the GRU's state is carried through the whole episode (reset at episode starts) and
+advanced by one GRU step per env step (:meth:`RoleEncoder.step`), so acting costs one step
+instead of ``H`` and the memory reaches back to the episode's start. Training reruns the GRU
+over the last ``H`` steps (fewer at the episode's or the rollout's start) from the state stored
+before them (``h0`` of :meth:`RoleEncoder.forward`): truncated back-propagation through time
+over ``H`` steps, with exactly the rollout's numbers. Inside an episode shorter than ``H`` both
+memories compute the same thing.
 
 Regularisers: ``L_distinct`` (Eq 6) pushes prototypes apart. The paper's negative squared
 distance is unbounded below, so here the prototypes are L2-normalised (distances lie in [0, 4]).
@@ -83,16 +83,19 @@ class RoleEncoder(nn.Module):
         """Role prototypes ``Z_Phi``, unit length: ``(n_roles, hidden)``."""
         return F.normalize(self.prototype_mlp(self.prototype_seed), dim=-1)
 
-    def forward(self, history: th.Tensor, length: th.Tensor) -> RoleOutput:
+    def forward(self, history: th.Tensor, length: th.Tensor, h0: th.Tensor | None = None) -> RoleOutput:
         """:param history: ``(batch, H, n_agents, obs_dim)`` right-aligned, newest last.
 
         :param length: ``(batch,)`` long, steps of the current episode in the window (1..H)
+        :param h0: ``(batch, n_agents, hidden)`` GRU state before the window's first step of the
+            episode (recurrent memory), or ``None`` for a zero start
         """
         batch, horizon, n_agents, obs_dim = history.shape
         length = length.clamp(1, horizon)
         x = left_align(history, length)  # (batch, H, n_agents, obs_dim)
         x = x.permute(0, 2, 1, 3).reshape(batch * n_agents, horizon, obs_dim)
-        out, _ = self.gru(self.input(x))  # (batch * n_agents, H, hidden); causal, zero start
+        start = None if h0 is None else h0.reshape(1, batch * n_agents, -1).contiguous()
+        out, _ = self.gru(self.input(x), start)  # (batch * n_agents, H, hidden); causal
         last = length.repeat_interleave(n_agents) - 1  # (batch * n_agents,)
         rows = th.arange(batch * n_agents, device=history.device)
         z_now = out[rows, last]
