@@ -114,7 +114,7 @@ def parts(policy: RPMATPolicy, obs, history, length, device: th.device, rounds: 
 
         variants = {
             "encoder": sync(lambda: policy.encoder(obs["obs"])),
-            "roles+scores": sync(lambda: policy._encode(obs, history, length, None, True)),
+            "roles+scores": sync(lambda: policy._encode(obs, history, length, None, True, incremental=True)),
             "decoder cache": sync(lambda: policy.decoder.generate(o_hat, order, mask, mode="cache")),
             "decoder recompute": sync(lambda: policy.decoder.generate(o_hat, order, mask, mode="recompute")),
         }
@@ -122,6 +122,35 @@ def parts(policy: RPMATPolicy, obs, history, length, device: th.device, rounds: 
     out = {k: float(np.median(v)) * 1e3 for k, v in times.items()}
     out["roles+scores"] -= out["encoder"]  # _encode runs the encoder too
     return out
+
+
+def memory_comparison(agents: list[int], device: th.device, rounds: int) -> list[dict[str, Any]]:
+    """RPMAT's rollout step (``advance_history`` + cached ``act``, batch 8) with the window vs the
+    recurrent role memory, interleaved; ratio = recurrent time / window time."""
+    rows = []
+    for n in agents:
+        variants, setups = {}, {}
+        for algo in ("rpmat", "rpmat_recurrent"):
+            policy = build(algo, n, device)
+            obs = observations(n, 8, device)
+            history, length = full_history(policy, obs)
+            starts = th.zeros(8, dtype=th.bool, device=device)
+            setups[algo] = (policy, obs, history, length, starts)
+
+            def run(setup=setups[algo]) -> None:
+                policy, obs, history, length, starts = setup
+                with th.no_grad():
+                    hist, lens = policy.advance_history(history, length, obs["obs"], starts)
+                policy.act(obs, hist, lens)
+                synchronize(device)
+
+            variants[algo] = run
+        times = interleaved(variants, rounds, calls=2)
+        rows.append({"n_agents": n, "batch": 8,
+                     "window ms": float(np.median(times["rpmat"])) * 1e3,
+                     "recurrent ms": float(np.median(times["rpmat_recurrent"])) * 1e3,
+                     "recurrent / window": median_ratio(times["rpmat_recurrent"], times["rpmat"])})
+    return rows
 
 
 def ops_per_position(n: int, batch: int, device: th.device) -> dict[str, float]:
@@ -194,6 +223,13 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
     for key, d in ops.items():
         print(f"  decoder generate(), batch 8, {key}: top-level tensor ops per position: "
               + ", ".join(f"{m} {v:.1f}" for m, v in d.items()))
+    memory = []
+    if {"rpmat", "rpmat_recurrent"} <= set(args.algos):
+        memory = memory_comparison(args.agents, device, rounds)
+        for row in memory:
+            print(f"  role memory, rollout step (advance_history + act), n={row['n_agents']}, batch 8: window "
+                  f"{row['window ms']:.2f} ms, recurrent {row['recurrent ms']:.2f} ms, "
+                  f"recurrent / window {row['recurrent / window']:.3f}")
     targets = []
 
     def ratio(algo: str, n: int, batch: int = 8) -> float:
@@ -208,7 +244,8 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
             scaling = np.median(samples[(algo, 32, 8, "cache")]) / np.median(samples[(algo, 8, 8, "cache")])
             targets.append(check(f"{algo} cache time n=32 / n=8, batch 8", float(scaling), 5.0))
     payload = {"args": vars(args), "rows": rows, "targets": targets, "rpmat_act_split_ms": breakdown,
-               "cache_vs_recompute_max_abs_diff": diffs, "decoder_ops_per_position": ops}
+               "cache_vs_recompute_max_abs_diff": diffs, "decoder_ops_per_position": ops,
+               "role_memory_rollout_step": memory}
     write_json("generation", args, payload)
     return payload
 

@@ -211,8 +211,8 @@ class RPMATPolicy(ActorCriticPolicy):
         """Append the newest observation to a right-aligned window (or advance the carried state).
 
         :param history: ``(batch, H, n, obs_dim)`` or ``None`` (nothing seen yet); with
-            ``role_memory="recurrent"`` ``(batch, H, n, obs_dim + role_hidden)``: each step's
-            observation and the role state before it
+            ``role_memory="recurrent"`` ``(batch, H, n, obs_dim + 2 * role_hidden)``: each step's
+            observation, the role state before it and the state after it
         :param length: ``(batch,)`` episode steps in the window
         :param obs: ``(batch, n, obs_dim)`` the observation just received
         :param episode_start: ``(batch,)`` bool, True where ``obs`` starts an episode
@@ -233,26 +233,26 @@ class RPMATPolicy(ActorCriticPolicy):
     def _advance_state(
         self, history: th.Tensor | None, length: th.Tensor | None, obs: th.Tensor, episode_start: th.Tensor | None
     ) -> tuple[th.Tensor, th.Tensor]:
+        """One GRU step per env step; the window keeps ``[obs, state before, state after]`` per step."""
         assert self.role_encoder is not None
-        batch = obs.shape[0]
+        batch, d, hidden = obs.shape[0], self.obs_dim, self.role_hidden
         if history is None or length is None:
-            history = obs.new_zeros(batch, self.history_len, self.n_agents, self.obs_dim + self.role_hidden)
+            history = obs.new_zeros(batch, self.history_len, self.n_agents, d + 2 * hidden)
             length = th.zeros(batch, dtype=th.long, device=obs.device)
-            h_prev = obs.new_zeros(batch, self.n_agents, self.role_hidden)
-        else:  # the state after the previous step: one GRU step from the state before it
-            newest = history[:, -1]
-            h_prev = self.role_encoder.step(newest[..., : self.obs_dim], newest[..., self.obs_dim :])
+        h_prev = history[:, -1, :, d + hidden :]  # the state after the previous step
         length = (length + 1).clamp_max(self.history_len)
         if episode_start is not None:
             start = episode_start.bool()
             h_prev = th.where(start.view(-1, 1, 1), th.zeros_like(h_prev), h_prev)
             length = th.where(start, th.ones_like(length), length)
-        entry = th.cat([obs, h_prev], dim=-1).unsqueeze(1)
+        entry = th.cat([obs, h_prev, self.role_encoder.step(obs, h_prev)], dim=-1).unsqueeze(1)
         return th.cat([history[:, 1:], entry], dim=1), length
 
     def stored_role_state(self, history: th.Tensor | None) -> th.Tensor | None:
         """What the rollout buffer keeps besides the observations: the role state before the step."""
-        return history[:, -1, :, self.obs_dim :] if self.recurrent_roles and history is not None else None
+        if not self.recurrent_roles or history is None:
+            return None
+        return history[:, -1, :, self.obs_dim : self.obs_dim + self.role_hidden]
 
     # the model ---------------------------------------------------------------------------------
     def _role_vectors(
@@ -266,7 +266,7 @@ class RPMATPolicy(ActorCriticPolicy):
     ) -> tuple[th.Tensor | None, RoleOutput | None, th.Tensor | None]:
         """Role vectors ``g`` for RGCA, the role encoder's output and the noise to store.
 
-        ``incremental``: with the recurrent memory, advance the carried state by one GRU step
+        ``incremental``: with the recurrent memory, read the states :meth:`advance_history` carried
         (acting) instead of rerunning the window from its stored start state (training); both give
         the same numbers on a window the rollout filled.
         """
@@ -285,11 +285,12 @@ class RPMATPolicy(ActorCriticPolicy):
             return role_noise, None, role_noise
         assert self.role_encoder is not None
         if self.recurrent_roles and history is not None and length is not None:
-            d = self.obs_dim
-            if incremental:  # acting: one GRU step from the carried state
-                role = self.role_encoder.recurrent(agent_obs, history[:, -1, :, d:], length)
+            d, hidden = self.obs_dim, self.role_hidden
+            if incremental:  # acting: the states advance_history computed
+                newest = history[:, -1]
+                role = self.role_encoder.from_states(newest[..., d + hidden :], newest[..., d : d + hidden], length)
             else:  # training: rerun the window from the state stored before its first step
-                h0 = left_align(history[..., d:], length.clamp(1, history.shape[1]))[:, 0]
+                h0 = left_align(history[..., d : d + hidden], length.clamp(1, history.shape[1]))[:, 0]
                 role = self.role_encoder(history[..., :d], length, h0)
         else:
             if history is None or length is None:  # only the current observation is known
@@ -318,9 +319,10 @@ class RPMATPolicy(ActorCriticPolicy):
         length: th.Tensor | None,
         role_noise: th.Tensor | None,
         sample: bool,
+        incremental: bool = False,
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor | None, RoleOutput | None, th.Tensor | None, th.Tensor | None]:
         o_hat, values = self.encoder(obs["obs"])  # (batch, n, n_embd), (batch, n)
-        g, role, role_noise = self._role_vectors(obs, history, length, role_noise, sample)
+        g, role, role_noise = self._role_vectors(obs, history, length, role_noise, sample, incremental)
         scores = self.scorer(g, o_hat) if self.scorer is not None else None
         return o_hat, values, g, role, role_noise, scores
 
@@ -341,7 +343,9 @@ class RPMATPolicy(ActorCriticPolicy):
         :param length: ``(batch,)`` episode steps inside the window
         :param deterministic: greedy order, noise-free roles, mean / argmax actions
         """
-        o_hat, values, g, _, role_noise, scores = self._encode(obs, history, length, None, not deterministic)
+        o_hat, values, g, _, role_noise, scores = self._encode(
+            obs, history, length, None, not deterministic, incremental=True
+        )
         batch = o_hat.shape[0]
         dist = self._order_distribution(scores, batch, o_hat)
         if dist is None:

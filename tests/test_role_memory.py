@@ -30,15 +30,21 @@ def test_one_step_per_observation_equals_the_window_gru():
     th.manual_seed(0)
     encoder = RoleEncoder(obs_dim=6, n_roles=3, hidden=16)
     steps = th.randn(2, 5, 4, 6)  # (batch, time, n_agents, obs_dim), one episode from t = 0
-    h = th.zeros(2, 4, 16)
+    h = h_start = th.zeros(2, 4, 16)
     for t in range(5):
         length = th.full((2,), t + 1)
-        carried = encoder.recurrent(steps[:, t], h, length)
+        h_next = encoder.step(steps[:, t], h)
+        carried = encoder.from_states(h_next, h, length)
         window = encoder(steps[:, : t + 1], length)
         th.testing.assert_close(carried.logits, window.logits, atol=1e-5, rtol=0)
         if t:
             th.testing.assert_close(carried.prev_logits, window.prev_logits, atol=1e-5, rtol=0)
-        h = encoder.step(steps[:, t], h)
+        if t >= 2:  # a window that starts later, from the carried state, gives the same output
+            later = encoder(steps[:, 2 : t + 1], length - 2, h_start)
+            th.testing.assert_close(later.logits, window.logits, atol=1e-5, rtol=0)
+        if t == 1:
+            h_start = h_next  # the state before step 2
+        h = h_next
 
 
 def test_policy_matches_window_mode_until_the_window_slides():
@@ -57,8 +63,11 @@ def test_policy_matches_window_mode_until_the_window_slides():
         for name, model in (("window", window), ("carried", carried)):
             hist, length = model.policy.advance_history(*states[name], step["obs"], start)
             states[name] = (hist, length)
-            _, role, _ = model.policy._role_vectors(step, hist, length, None, sample=False)
+            _, role, _ = model.policy._role_vectors(step, hist, length, None, sample=False, incremental=True)
             logits[name] = role.logits
+            if name == "carried":  # acting reads the carried state; training reruns the window: same logits
+                _, again, _ = model.policy._role_vectors(step, hist, length, None, sample=False)
+                th.testing.assert_close(again.logits, role.logits, atol=1e-5, rtol=0)
         if t < 4:
             th.testing.assert_close(logits["carried"], logits["window"], atol=1e-5, rtol=0)
     assert not th.allclose(logits["carried"], logits["window"], atol=1e-4)  # the window forgot t = 0, 1
@@ -72,8 +81,10 @@ def test_state_resets_at_episode_start_and_buffer_keeps_the_step_start_state():
     fresh, _ = policy.advance_history(None, None, obs, th.tensor([True]))
     mid, _ = policy.advance_history(fresh, th.tensor([1]), obs, th.tensor([False]))
     again, length = policy.advance_history(mid, th.tensor([2]), obs, th.tensor([True]))
-    assert th.equal(fresh[:, -1, :, d:], th.zeros(1, policy.n_agents, policy.role_hidden))
-    th.testing.assert_close(mid[:, -1, :, d:], policy.role_encoder.step(obs, fresh[:, -1, :, d:]))
+    h = policy.role_hidden
+    assert th.equal(fresh[:, -1, :, d : d + h], th.zeros(1, policy.n_agents, h))  # [obs, before, after]
+    th.testing.assert_close(fresh[:, -1, :, d + h :], policy.role_encoder.step(obs, fresh[:, -1, :, d : d + h]))
+    th.testing.assert_close(mid[:, -1, :, d : d + h], fresh[:, -1, :, d + h :])
     assert th.equal(again[:, -1], fresh[:, -1]) and int(length[0]) == 1
     model.learn(16)
     buffer = model.rollout_buffer
@@ -93,17 +104,18 @@ def test_training_windows_start_at_the_rollout_and_replay_the_carried_state():
     model.learn(16)
     buffer = model.rollout_buffer
     batch = next(buffer.get(8))
-    # rebuild in step order from the flattened buffer (one env: flat index = step)
+    # one env: flat index = step
     lengths = np.minimum(buffer.history_length.reshape(-1), np.arange(8) + 1)
     policy = model.policy
     with th.no_grad():
         obs = {k: th.as_tensor(v) for k, v in buffer.observations.items()}
         windows = th.as_tensor(buffer._history_windows(np.arange(8)))
-        length_t = th.as_tensor(lengths)
-        full, _, _ = policy._role_vectors(obs, windows, length_t, None, False)
-        one, _, _ = policy._role_vectors(obs, windows, length_t, None, False, incremental=True)
+        _, full, _ = policy._role_vectors(obs, windows, th.as_tensor(lengths), None, False)
+        # the state stored before step t + 1 is the one the rollout computed after step t
+        carried = th.as_tensor(buffer.role_state[1:]) @ policy.role_encoder.prototypes().T
     assert lengths[0] == 1 and lengths[-1] == 4 and int(buffer.history_length.reshape(-1)[0]) > 1
-    th.testing.assert_close(full, one, atol=1e-5, rtol=0)
+    assert not buffer.episode_starts[1:].any()
+    th.testing.assert_close(full.logits[:-1], carried, atol=1e-5, rtol=0)
     assert batch.history.shape[-1] == policy.obs_dim + policy.role_hidden
     assert max(model.first_minibatch_deviation.values()) <= 1e-5
 

@@ -112,17 +112,15 @@ class RoleEncoder(nn.Module):
         out, _ = self.gru(x, h_prev.reshape(1, batch * n_agents, -1).contiguous())
         return out.view(batch, n_agents, -1)
 
-    def recurrent(self, obs: th.Tensor, h_prev: th.Tensor, length: th.Tensor) -> RoleOutput:
-        """Role logits from the carried GRU state (recurrent memory).
+    def from_states(self, h_now: th.Tensor, h_prev: th.Tensor, length: th.Tensor) -> RoleOutput:
+        """Role logits from carried GRU states (recurrent memory), no GRU step.
 
-        :param obs: ``(batch, n, obs_dim)`` the current observation
-        :param h_prev: ``(batch, n, hidden)`` the state after the previous step of the episode (zeros
-            at its first step)
+        :param h_now: ``(batch, n, hidden)`` the state after the current observation
+        :param h_prev: ``(batch, n, hidden)`` the state before it (zeros at the episode's first step)
         :param length: ``(batch,)`` episode steps so far, counting this one (>= 2: ``h_prev`` is real)
         """
         protos = self.prototypes()
-        logits = self.step(obs, h_prev) @ protos.T  # L = Z_traj . Z_Phi^T
-        return RoleOutput(logits, h_prev @ protos.T, length)
+        return RoleOutput(h_now @ protos.T, h_prev @ protos.T, length)  # L = Z_traj . Z_Phi^T
 
     def assign(self, logits: th.Tensor, gumbel_noise: th.Tensor | None) -> th.Tensor:
         """Role assignment vector ``g`` (Eq 5). ``gumbel_noise=None`` gives the noise-free softmax."""
