@@ -42,6 +42,24 @@ def parser(description: str) -> argparse.ArgumentParser:
     return p
 
 
+def preset(spec: str) -> tuple[str, dict[str, Any]]:
+    """``"rpmat_recurrent:history_len=2"`` -> ``("rpmat_recurrent", {"history_len": 2})``: a preset
+    name and policy keyword arguments over its defaults (integers, floats or strings)."""
+    name, _, rest = spec.partition(":")
+    kwargs: dict[str, Any] = {}
+    for pair in filter(None, rest.split(",")):
+        key, _, text = pair.partition("=")
+        value: Any = text
+        for cast in (int, float):
+            try:
+                value = cast(text)
+                break
+            except ValueError:
+                pass
+        kwargs[key] = value
+    return name, kwargs
+
+
 def setup(args: argparse.Namespace) -> th.device:
     """Apply ``--threads`` and check ``--device``."""
     th.set_num_threads(args.threads)

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 import torch as th
-from common import check, interleaved, median_ratio, parser, print_table, setup, write_json
+from common import check, interleaved, median_ratio, parser, preset, print_table, setup, write_json
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import envs
@@ -48,8 +48,9 @@ def timed(fn: Callable, store: dict[str, float], key: str) -> Callable:
 
 def build(algo: str, args: argparse.Namespace, device: th.device):
     venv = DummyVecEnv([lambda: envs.make_env(args.env)] * args.n_envs)
-    model = make_model(algo, venv, seed=args.seed, device=device, n_steps=args.n_steps,
-                       batch_size=args.batch_size, n_epochs=args.n_epochs)
+    name, policy_kwargs = preset(algo)
+    model = make_model(name, venv, seed=args.seed, device=device, n_steps=args.n_steps,
+                       batch_size=args.batch_size, n_epochs=args.n_epochs, policy_kwargs=policy_kwargs)
     split: dict[str, float] = defaultdict(float)
     model.collect_rollouts = timed(model.collect_rollouts, split, "rollout")
     model.train = timed(model.train, split, "update")
@@ -166,8 +167,8 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
         minibatch[algo] = {k: float(np.median(v)) * 1e3 for k, v in t.items()}
 
     parts = {}
-    for algo in ("rpmat", "rpmat_recurrent"):
-        if algo in models:
+    for algo in models:
+        if getattr(models[algo][0].policy, "role_encoder", None) is not None:
             t = interleaved(rpmat_minibatch_parts(models[algo][0]), 3 if args.quick else 10, calls=2)
             parts[algo] = {k: float(np.median(v)) * 1e3 for k, v in t.items()}
 
@@ -196,8 +197,8 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
 if __name__ == "__main__":
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--env", default="ant8x1", help="registered env (envs.list_envs())")
-    p.add_argument("--algos", nargs="+", default=["rpmat", "rpmat_recurrent", "mat", "mappo"],
-                   help="presets; the ratio is against mappo")
+    p.add_argument("--algos", nargs="+", default=["rpmat", "rpmat_recurrent", "rpmat_recurrent:history_len=2", "mat", "mappo"],
+                   help="presets, optionally with policy kwargs (NAME:key=value,...); the ratio is against mappo")
     p.add_argument("--n-envs", type=int, default=8, help="DummyVecEnv size")
     p.add_argument("--n-steps", type=int, default=100, help="rollout steps per env")
     p.add_argument("--batch-size", type=int, default=100, help="minibatch size (MAT's MuJoCo setting: 100)")
