@@ -197,7 +197,8 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
 if __name__ == "__main__":
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--env", default="ant8x1", help="registered env (envs.list_envs())")
-    p.add_argument("--algos", nargs="+", default=["rpmat", "rpmat_recurrent", "rpmat_recurrent:history_len=2", "mat", "mappo"],
+    p.add_argument("--algos", nargs="+",
+                   default=["rpmat", "rpmat_recurrent", "rpmat_recurrent:history_len=2", "mat", "mappo"],
                    help="presets, optionally with policy kwargs (NAME:key=value,...); the ratio is against mappo")
     p.add_argument("--n-envs", type=int, default=8, help="DummyVecEnv size")
     p.add_argument("--n-steps", type=int, default=100, help="rollout steps per env")
