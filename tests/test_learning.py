@@ -90,3 +90,11 @@ def test_reveal_always_every_mat_style_preset_beats_order_blind(preset):
 def test_reveal_always_mappo_cannot_beat_order_blind():
     score = train_and_score("mappo", "always", 40_000)
     assert score.reward <= ORDER_BLIND + 0.05  # a decentralized actor has no way to the target
+
+
+def test_reveal_first_recurrent_role_memory_learns_it_too():
+    """The carried GRU state (``rpmat_recurrent``; episodes no longer than its training window here)
+    remembers the step-0 flag as the window does."""
+    score = train_and_score("rpmat_recurrent", "first", 60_000)
+    assert score.order_follows_leader is not None and score.order_follows_leader >= 0.75
+    assert score.reward >= MEMORYLESS_FIRST + 0.1
