@@ -90,9 +90,8 @@ class RPMATRolloutBuffer(DictRolloutBuffer):
         self.history_length = np.zeros(shape[:2], dtype=np.int64)
         state_dim = self.role_state_dim
         self.role_state = np.zeros((*shape, state_dim), dtype=np.float32) if state_dim else None
-        self.history_prefix = np.zeros(
-            (self.n_envs, max(self.history_len - 1, 0), self.n_agents, self.agent_obs_dim), dtype=np.float32
-        )
+        prefix_len = 0 if state_dim else max(self.history_len - 1, 0)  # carried states need no prefix
+        self.history_prefix = np.zeros((self.n_envs, prefix_len, self.n_agents, self.agent_obs_dim), dtype=np.float32)
 
     def nbytes_per_step(self) -> float:
         """Bytes of storage per stored env step (all arrays, the window prefix amortised)."""
@@ -179,9 +178,9 @@ class RPMATRolloutBuffer(DictRolloutBuffer):
             if self.history_len:
                 steps = np.swapaxes(self.observations["obs"], 0, 1)  # (E, T, n, d)
                 prefix = self.history_prefix
-                if self.role_state is not None:  # [obs ; state before the step]; the prefix is never read
+                if self.role_state is not None:  # [obs ; state before the step]; the padding is never read
                     steps = np.concatenate([steps, np.swapaxes(self.role_state, 0, 1)], axis=-1)
-                    prefix = np.zeros((*prefix.shape[:-1], steps.shape[-1]), dtype=np.float32)
+                    prefix = np.zeros((self.n_envs, self.history_len - 1, *steps.shape[2:]), dtype=np.float32)
                 self._window_source = np.concatenate([prefix, steps], axis=1).reshape(
                     -1, self.n_agents, steps.shape[-1]
                 )
