@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The runs behind the README's results section (issue 6), with the budgets this 2-core
 # machine allowed. Run folders land in ${LOGS:-logs/paper}/<algo>/<env>_<k>/; the report and
-# order statistics are built at the end. Usage: bash experiments/paper_runs.sh [order|spread|ant|report]
+# order statistics are built at the end. Usage: bash experiments/paper_runs.sh [order|spread|ant|memory|report]
 set -euo pipefail
 cd "${CODE:-$(dirname "$0")/..}"   # CODE: run a frozen checkout (e.g. a git worktree) of the code
 PY=${PY:-.venv/bin/python}
@@ -45,6 +45,20 @@ four_algos() {  # four_algos ENV GROUP STEPS EVAL_FREQ EVAL_EPISODES: rpmat, mat
 
 spread() { four_algos spread spread "${SPREAD_STEPS:-100000}" 10000 16; }  # MPE simple_spread
 ant() { four_algos ant8x1 ant "${ANT_STEPS:-100000}" 20000 3; }           # MA-MuJoCo Ant 8x1
+
+memory() {  # role memory: window vs recurrent, order game with 8-step episodes, reveal="first", seed 0
+    local h algo
+    for h in 2 4 8; do
+        for algo in rpmat rpmat_recurrent; do
+            [ "$h" = 8 ] && [ "$algo" = rpmat_recurrent ] && continue  # = the window when H >= T
+            done_already "$LOGS/memory/h$h/$algo" 0 order_game && continue
+            "$PY" train.py --algo "$algo" --env order_game -n 60000 --seed 0 --no-progress -f "$LOGS/memory/h$h" \
+                --eval-freq 5000 --eval-episodes 32 --save-freq 0 --hyperparams "policy_kwargs:dict(history_len=$h)" \
+                --env-kwargs n_agents:2 n_symbols:4 episode_length:8 reveal:first > /dev/null
+        done
+        "$PY" evaluate.py --report "$LOGS/memory/h$h"/* --out "results/role_memory/h$h"
+    done
+}
 
 report() {
     for group in order_first order_always order_first_n4 order_always_n4 spread ant; do
