@@ -173,11 +173,20 @@ def markdown_table(rows: Sequence[Row], last: int = LAST_N, metric: str = "retur
     return "\n".join(lines)
 
 
+def steps_label(x: float, _pos: object = None) -> str:
+    """Axis label for a step count: 150000 -> ``150k``, 2000000 -> ``2M``."""
+    for scale, suffix in ((1e6, "M"), (1e3, "k")):
+        if abs(x) >= scale:
+            return f"{x / scale:g}{suffix}"
+    return f"{x:g}"
+
+
 def plot_curves(runs: Sequence[Run], path: str | Path, n_boot: int = 1000, seed: int = 0,
                 metric: str = "return") -> Path:
     """Learning curves: mean over runs and a bootstrap 95% band, one panel per env."""
     try:
         from matplotlib.figure import Figure  # no pyplot: leaves the user's backend alone
+        from matplotlib.ticker import FuncFormatter, MaxNLocator
     except ImportError:
         raise ImportError("the learning curves need matplotlib: pip install -e .[plots]") from None
     env_names = sorted({r.env for r in runs})
@@ -195,6 +204,8 @@ def plot_curves(runs: Sequence[Run], path: str | Path, n_boot: int = 1000, seed:
                 ax.fill_between(grid, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
         ax.set_title(env)
         ax.set_xlabel("env steps")
+        ax.xaxis.set_major_locator(MaxNLocator(6))
+        ax.xaxis.set_major_formatter(FuncFormatter(steps_label))
         ax.set_ylabel(f"evaluation {METRICS[metric]}")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)

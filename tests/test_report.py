@@ -118,3 +118,10 @@ def test_success_metric_uses_saved_successes(tmp_path):
     write_run(tmp_path, "mat", "smax_3m", 1, np.zeros((6, 2)))
     with pytest.raises(FileNotFoundError, match="no successes"):
         report.find_runs([tmp_path / "mat"], metric="success")
+
+
+def test_step_labels_are_short():
+    from sb3_rpmat.report import steps_label
+
+    assert [steps_label(x) for x in (0, 500, 25_000, 125_000, 2_000_000, 1_500_000)] == [
+        "0", "500", "25k", "125k", "2M", "1.5M"]
