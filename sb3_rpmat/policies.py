@@ -81,7 +81,8 @@ class RPMATPolicy(ActorCriticPolicy):
         ``"none"`` (scores from ``o_hat`` only, PMAT)
     :param n_roles: number of role prototypes ``d``
     :param role_hidden: GRU / prototype size
-    :param history_len: observations the role encoder sees (current one included), ``role_memory="window"``
+    :param history_len: observations the role encoder sees (current one included); with
+        ``role_memory="recurrent"``, the steps training back-propagates through
     :param role_memory: ``"window"``: the role GRU reruns over the last ``history_len`` observations
         at every step (the default); ``"recurrent"``: its state is carried through the episode, one
         GRU step per env step when acting, and training back-propagates through the last
@@ -338,8 +339,8 @@ class RPMATPolicy(ActorCriticPolicy):
 
         :param obs: joint observation tensors
         :param history: what :meth:`advance_history` returned: the right-aligned observation
-            window ``(batch, H, n, obs_dim)``, or the role states ``(batch, 2, n, role_hidden)``
-            with ``role_memory="recurrent"``
+            window ``(batch, H, n, obs_dim)``, with ``role_memory="recurrent"``
+            ``(batch, H, n, obs_dim + 2 * role_hidden)`` (observations and carried states)
         :param length: ``(batch,)`` episode steps inside the window
         :param deterministic: greedy order, noise-free roles, mean / argmax actions
         """

@@ -48,7 +48,7 @@ def test_one_step_per_observation_equals_the_window_gru():
 
 
 def test_policy_matches_window_mode_until_the_window_slides():
-    """Same weights, same observations: both memories give the same roles and orders for H steps."""
+    """Same weights, same observations: both memories give the same role logits for H steps."""
     window = small_model("rpmat", policy_kwargs=dict(history_len=4))
     carried = small_model("rpmat", policy_kwargs=dict(history_len=4, role_memory="recurrent"))
     carried.policy.load_state_dict(window.policy.state_dict())
@@ -104,13 +104,11 @@ def test_training_windows_start_at_the_rollout_and_replay_the_carried_state():
     model.learn(16)
     buffer = model.rollout_buffer
     batch = next(buffer.get(8))
-    # one env: flat index = step
-    lengths = np.minimum(buffer.history_length.reshape(-1), np.arange(8) + 1)
+    in_order = buffer._get_samples(np.arange(8))  # one env: flat index = step
+    lengths = in_order.history_length.numpy()
     policy = model.policy
     with th.no_grad():
-        obs = {k: th.as_tensor(v) for k, v in buffer.observations.items()}
-        windows = th.as_tensor(buffer._history_windows(np.arange(8)))
-        _, full, _ = policy._role_vectors(obs, windows, th.as_tensor(lengths), None, False)
+        _, full, _ = policy._role_vectors(in_order.observations, in_order.history, in_order.history_length, None, False)
         # the state stored before step t + 1 is the one the rollout computed after step t
         carried = th.as_tensor(buffer.role_state[1:]) @ policy.role_encoder.prototypes().T
     assert lengths[0] == 1 and lengths[-1] == 4 and int(buffer.history_length.reshape(-1)[0]) > 1
