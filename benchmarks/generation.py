@@ -26,6 +26,7 @@ import torch as th
 from common import check, interleaved, median_ratio, parser, print_table, setup, synchronize, write_json
 from gymnasium import spaces
 
+from sb3_rpmat.common.kernels import native_kernels
 from sb3_rpmat.distributions import PlackettLuce
 from sb3_rpmat.policies import RPMATPolicy
 from sb3_rpmat.presets import get_spec
@@ -98,8 +99,8 @@ def agreement(policy: RPMATPolicy, obs, history, length) -> float:
 
 
 def parts(policy: RPMATPolicy, obs, history, length, device: th.device, rounds: int) -> dict[str, float]:
-    """Median ms of the pieces of one RPMAT ``act`` call (where the time goes)."""
-    with th.no_grad():
+    """Median ms of the pieces of one RPMAT ``act`` call (where the time goes), with the kernels ``act`` uses."""
+    with th.no_grad(), native_kernels():
         o_hat, _, g, _, _, scores = policy._encode(obs, history, length, None, True)
         order = PlackettLuce(scores).sample() if scores is not None else None
         if order is None:
@@ -108,7 +109,8 @@ def parts(policy: RPMATPolicy, obs, history, length, device: th.device, rounds: 
 
         def sync(fn):
             def run():
-                fn()
+                with native_kernels():
+                    fn()
                 synchronize(device)
             return run
 
@@ -117,10 +119,13 @@ def parts(policy: RPMATPolicy, obs, history, length, device: th.device, rounds: 
             "roles+scores": sync(lambda: policy._encode(obs, history, length, None, True, incremental=True)),
             "decoder cache": sync(lambda: policy.decoder.generate(o_hat, order, mask, mode="cache")),
             "decoder recompute": sync(lambda: policy.decoder.generate(o_hat, order, mask, mode="recompute")),
+            "act cache": act_fn(policy, "cache", obs, history, length, device),
         }
         times = interleaved(variants, rounds, calls=2)
     out = {k: float(np.median(v)) * 1e3 for k, v in times.items()}
     out["roles+scores"] -= out["encoder"]  # _encode runs the encoder too
+    # the rest of a cached act call: the order's Plackett-Luce sample and log-prob, outputs
+    out["rest"] = out.pop("act cache") - out["encoder"] - out["roles+scores"] - out["decoder cache"]
     return out
 
 

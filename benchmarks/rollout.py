@@ -1,13 +1,17 @@
-"""Rollout collection with ``SubprocVecEnv`` on this machine's cores vs the raw env's stepping rate.
+"""Rollout collection with subprocess vec envs on this machine's cores vs the raw env's stepping rate.
 
 Definitions (env ant8x1):
 
 * **raw**: one joint env (``envs.make_env``, the env every ``SubprocVecEnv`` worker runs) stepped
   in this process, one core, with pre-drawn uniform random actions, resets included;
-* **vec random**: the same ``SubprocVecEnv`` the algorithms use, stepped with pre-drawn random
-  actions and no policy (what the workers and the pipes allow);
+* **vec random**: the same vec env the algorithms use, stepped with pre-drawn random actions and
+  no policy (what the workers and the pipes allow);
 * **rollout**: ``collect_rollouts`` of RPMAT (and of the MAPPO baseline, plain SB3 PPO) on its own
-  ``SubprocVecEnv`` of the same size: policy forward, env step, buffer writes, GAE.
+  vec env of the same size: policy forward, env step, buffer writes, GAE.
+
+Two vec envs (``--vec-envs``), each row says which: ``subproc`` is SB3's ``SubprocVecEnv`` (one
+process per env), ``batched`` is :class:`sb3_rpmat.common.batched_subproc.BatchedSubprocVecEnv`
+(one process per core, each stepping its share of the envs; ``train.py --vec-env batched``).
 
 env-steps/s counts the steps of all envs; ``ratio`` is the median over rounds of the rate over
 the raw rate measured in the same round (``vs vec random`` likewise). The workers are forked
@@ -29,11 +33,12 @@ from typing import Any
 import numpy as np
 import torch as th
 from common import check, median_ratio, parser, print_table, setup, write_json
-from stable_baselines3.common.vec_env import SubprocVecEnv
+from stable_baselines3.common.vec_env import SubprocVecEnv, VecEnv
 from training import timed
 
 import envs
 from sb3_rpmat import make_model
+from sb3_rpmat.common.batched_subproc import BatchedSubprocVecEnv
 
 
 def raw_runner(env_name: str, seed: int):
@@ -54,11 +59,12 @@ def raw_runner(env_name: str, seed: int):
     return run, env
 
 
-def vec_env(env_name: str, n_envs: int) -> SubprocVecEnv:
-    return SubprocVecEnv([lambda: envs.make_env(env_name)] * n_envs, start_method="fork")
+def vec_env(kind: str, env_name: str, n_envs: int) -> VecEnv:
+    cls = {"subproc": SubprocVecEnv, "batched": BatchedSubprocVecEnv}[kind]
+    return cls([lambda: envs.make_env(env_name)] * n_envs, start_method="fork")
 
 
-def vec_random_runner(venv: SubprocVecEnv, seed: int):
+def vec_random_runner(venv: VecEnv, seed: int):
     rng = np.random.default_rng(seed)
     low, high = venv.action_space.low, venv.action_space.high
     venv.reset()
@@ -73,7 +79,7 @@ def vec_random_runner(venv: SubprocVecEnv, seed: int):
     return run
 
 
-def rollout_runner(algo: str, venv: SubprocVecEnv, n_steps: int, seed: int, device: th.device):
+def rollout_runner(algo: str, venv: VecEnv, n_steps: int, seed: int, device: th.device):
     model = make_model(algo, venv, seed=seed, device=device, n_steps=n_steps, batch_size=n_steps * venv.num_envs)
     split: dict[str, float] = defaultdict(float)
     model.env.step = timed(model.env.step, split, "env.step")
@@ -91,6 +97,11 @@ def rollout_runner(algo: str, venv: SubprocVecEnv, n_steps: int, seed: int, devi
     return run, split
 
 
+def vec_random_of(label: str, default_kind: str) -> str:
+    """The no-policy row of ``label``'s vec env (for the raw env: of ``default_kind``)."""
+    return f"vec random [{default_kind}]" if label == "raw" else "vec random [" + label.split(" [")[1]
+
+
 def main(args: argparse.Namespace) -> dict[str, Any]:
     device = setup(args)
     rounds = 2 if args.quick else args.rounds
@@ -102,12 +113,17 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
     for n_envs in configs:
         n_steps = max(8, args.steps_per_rollout // n_envs) // (4 if args.quick else 1)
         steps = n_steps * n_envs  # env steps per sample, the same for every variant
-        vecs = {name: vec_env(args.env, n_envs) for name in ["vec random", *args.algos]}
-        runners = {"raw": lambda s: raw_run(s), "vec random": vec_random_runner(vecs["vec random"], args.seed)}
+        names = [f"{name} [{kind}]" for kind in args.vec_envs for name in ["vec random", *args.algos]]
+        vecs = {label: vec_env(label.split(" [")[1][:-1], args.env, n_envs) for label in names}
+        runners = {"raw": lambda s: raw_run(s)}
         algo_splits = {}
-        for algo in args.algos:
-            runners[algo], algo_splits[algo] = rollout_runner(algo, vecs[algo], n_steps, args.seed, device)
-        counts = {"raw": steps, "vec random": n_steps}  # raw steps one env; vec steps all of them
+        for label, venv in vecs.items():
+            if label.startswith("vec random"):
+                runners[label] = vec_random_runner(venv, args.seed)
+            else:
+                runners[label], algo_splits[label] = rollout_runner(label.split(" [")[0], venv, n_steps, args.seed,
+                                                                    device)
+        counts = {"raw": steps}  # raw steps one env; the vec envs step all of them
         for name, run in runners.items():  # warm-up
             run(max(1, counts.get(name, n_steps) // 4))
         for split in algo_splits.values():
@@ -128,7 +144,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
                 "algorithm": name, "n_agents": 8 if args.env == "ant8x1" else None, "batch": n_envs,
                 "ms/call": 1e3 * n_envs / float(np.median(rate)) if name != "raw" else 1e3 / float(np.median(rate)),
                 "env-steps/s": float(np.median(rate)), "ratio": median_ratio(rate, raw),
-                "vs vec random": median_ratio(rate, np.asarray(rates["vec random"])),
+                "vs vec random": median_ratio(rate, np.asarray(rates[vec_random_of(name, args.vec_envs[0])])),
             })
         for algo, split in algo_splits.items():
             total = float(np.sum(steps / np.asarray(rates[algo])))  # seconds of the timed rollouts
@@ -138,12 +154,13 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
                 if row["algorithm"] == algo and row["batch"] == n_envs:
                     row["policy %"] = 100 * shares.get("policy", 0.0)
                     row["env %"] = 100 * shares.get("env.step", 0.0)
-        for algo in ("rpmat", "rpmat_recurrent"):
-            if algo in rates:
-                targets.append(check(f"{algo} rollout / raw env-steps/s (n_envs={n_envs})",
-                                     median_ratio(np.asarray(rates[algo]), raw), 0.7, at_least=True))
+        for label in rates:
+            if label.split(" [")[0] in ("rpmat", "rpmat_recurrent"):
+                targets.append(check(f"{label} rollout / raw env-steps/s (n_envs={n_envs})",
+                                     median_ratio(np.asarray(rates[label]), raw), 0.7, at_least=True))
     raw_env.close()
-    print(f"{args.env}: SubprocVecEnv (fork) on {len(__import__('os').sched_getaffinity(0))} cores; batch = n_envs; "
+    print(f"{args.env}: {' / '.join(args.vec_envs)} vec envs (fork) on {len(__import__('os').sched_getaffinity(0))} "
+          "cores; batch = n_envs; "
           "ms/call = one step of all envs (raw: one env step); ratio = rate / raw rate (one env, one core, random "
           f"actions); medians of {rounds} interleaved rounds")
     print_table(rows, extra=("vs vec random", "policy %", "env %"))
@@ -157,7 +174,9 @@ if __name__ == "__main__":
     p.add_argument("--env", default="ant8x1", help="registered env (envs.list_envs())")
     p.add_argument("--algos", nargs="+", default=["rpmat", "rpmat_recurrent", "mappo"],
                    help="presets whose rollouts are timed")
-    p.add_argument("--n-envs", nargs="+", type=int, default=[8, 16, 32], help="SubprocVecEnv sizes")
+    p.add_argument("--n-envs", nargs="+", type=int, default=[8, 16, 32], help="vec env sizes")
+    p.add_argument("--vec-envs", nargs="+", choices=["subproc", "batched"], default=["subproc", "batched"],
+                   help="subproc: SB3's SubprocVecEnv (a process per env); batched: BatchedSubprocVecEnv")
     p.add_argument("--steps-per-rollout", type=int, default=1024, help="env steps per timed sample (all envs)")
     p.add_argument("--rounds", type=int, default=4, help="interleaved rounds")
     p.add_argument("--seed", type=int, default=0, help="seed")

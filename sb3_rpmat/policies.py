@@ -26,6 +26,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 
 from sb3_rpmat.common.agent_distributions import sample_gumbel
+from sb3_rpmat.common.kernels import native_kernels
 from sb3_rpmat.common.spaces import joint_space_dims, space_shape
 from sb3_rpmat.common.value_norm import ValueNormalizer
 from sb3_rpmat.distributions import PlackettLuce
@@ -219,7 +220,8 @@ class RPMATPolicy(ActorCriticPolicy):
         :param episode_start: ``(batch,)`` bool, True where ``obs`` starts an episode
         """
         if self.recurrent_roles:
-            return self._advance_state(history, length, obs, episode_start)
+            with native_kernels():
+                return self._advance_state(history, length, obs, episode_start)
         batch = obs.shape[0]
         if history is None or length is None:
             history = obs.new_zeros(batch, self.history_len, self.n_agents, self.obs_dim)
@@ -344,6 +346,12 @@ class RPMATPolicy(ActorCriticPolicy):
         :param length: ``(batch,)`` episode steps inside the window
         :param deterministic: greedy order, noise-free roles, mean / argmax actions
         """
+        with native_kernels():  # rollout-sized tensors: see sb3_rpmat.common.kernels
+            return self._act(obs, history, length, deterministic)
+
+    def _act(
+        self, obs: TensorDict, history: th.Tensor | None, length: th.Tensor | None, deterministic: bool
+    ) -> ActOutput:
         o_hat, values, g, _, role_noise, scores = self._encode(
             obs, history, length, None, not deterministic, incremental=True
         )
@@ -388,7 +396,8 @@ class RPMATPolicy(ActorCriticPolicy):
     @th.no_grad()
     def agent_values(self, obs: TensorDict) -> th.Tensor:
         """Denormalised per-agent values ``(batch, n)``; they depend on the current observation only."""
-        return self.value_norm.denormalize(self.encoder(obs["obs"])[1])
+        with native_kernels():
+            return self.value_norm.denormalize(self.encoder(obs["obs"])[1])
 
     # SB3 interface -----------------------------------------------------------------------------
     def _team(self, per_agent: th.Tensor, obs: TensorDict) -> th.Tensor:

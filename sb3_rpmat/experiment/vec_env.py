@@ -14,11 +14,14 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
 
 import envs
+from sb3_rpmat.common.batched_subproc import BatchedSubprocVecEnv
 from sb3_rpmat.experiment.errors import ExperimentError
 
 #: the first of these info keys becomes ``info["is_success"]``, which EvalCallback saves as ``successes``
 SUCCESS_KEYS = ("won", "score")
-VEC_ENVS: dict[str, type[DummyVecEnv] | type[SubprocVecEnv]] = {"dummy": DummyVecEnv, "subproc": SubprocVecEnv}
+#: ``--vec-env`` choices: one process (dummy), one process per env (SB3's subproc), or one process
+#: per core holding several envs each (batched, :class:`BatchedSubprocVecEnv`)
+VEC_ENVS: dict[str, type[VecEnv]] = {"dummy": DummyVecEnv, "subproc": SubprocVecEnv, "batched": BatchedSubprocVecEnv}
 
 
 class JointVecNormalize(VecNormalize):
@@ -62,7 +65,7 @@ class SuccessInfo(gymnasium.Wrapper):
 
 
 def _make_env(name: str, env_kwargs: Mapping[str, Any]) -> gymnasium.Env:
-    """Env factory run inside each worker; SubprocVecEnv workers ignore Ctrl-C (the main process saves)."""
+    """Env factory run inside each worker; subprocess workers ignore Ctrl-C (the main process saves)."""
     if multiprocessing.parent_process() is not None:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
     return SuccessInfo(envs.make_env(name, **env_kwargs))
@@ -97,7 +100,7 @@ def make_env(
     :param env_kwargs: keyword arguments for :func:`envs.make_env`
     :param n_envs: number of parallel envs
     :param seed: env ``i`` is seeded with ``seed + i``
-    :param vec_env: ``"dummy"`` or ``"subproc"``
+    :param vec_env: ``"dummy"``, ``"subproc"`` or ``"batched"`` (:data:`VEC_ENVS`)
     :param monitor_dir: folder for ``<i>.monitor.csv`` (``None``: Monitor without a file)
     :param append_monitor: append to existing monitor files (resuming)
     :param normalize: wrap in :class:`JointVecNormalize`

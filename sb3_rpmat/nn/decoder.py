@@ -14,18 +14,16 @@ an MLP. So the agent at position ``k`` sees the actions of its predecessors and 
   (kept for the speed comparison; both give the same numbers up to float rounding).
 
 Speed: at rollout sizes (a few envs, n <= 32, n_embd 64) a decoding position costs the number
-of tensor operations it dispatches, not their arithmetic. The cached step therefore calls the
-layers' weights through ``torch.nn.functional`` (no module dispatch), runs the self-attention
-query/key/value projections as one matmul, stores a position's keys and values with one copy,
-and leaves everything that does not depend on the sampled actions (cross-attention queries,
-the start token's features, the log-probabilities) outside the per-position loop.
+of tensor operations it dispatches, not their arithmetic. The cached mode
+(:mod:`sb3_rpmat.nn.incremental`) refolds the weights once per call so that a position needs
+few operations, and everything that does not depend on the sampled actions (cross-attention
+queries, the start token's features, the log-probabilities) stays outside the per-position loop.
 
 Tokens have ``action_dim + 1`` entries: the action (one-hot when discrete) and a start flag.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import NamedTuple, cast
 
 import torch as th
@@ -33,16 +31,16 @@ import torch.nn.functional as F
 from torch import nn
 
 from sb3_rpmat.common.agent_distributions import (
+    MASKED_LOGIT,
     AgentActionHead,
     AgentDistribution,
     MaskedCategorical,
     MaskedDiagGaussian,
+    sample_gumbel,
 )
-from sb3_rpmat.nn.attention import KVCache, MultiHeadAttention
+from sb3_rpmat.nn.attention import MultiHeadAttention
 from sb3_rpmat.nn.encoder import mlp
-
-#: ``step(k, previous_action) -> action-head output (batch, A)`` of one decoding position
-StepFn = Callable[[int, th.Tensor | None], th.Tensor]
+from sb3_rpmat.nn.incremental import StepFn, incremental
 
 
 def to_order(x: th.Tensor, order: th.Tensor) -> th.Tensor:
@@ -75,59 +73,9 @@ class DecoderBlock(nn.Module):
         x = self.ln2(enc + self.cross_attn(enc, x, causal=True))
         return self.ln3(x + self.mlp(x))
 
-    def start(self, enc: th.Tensor) -> BlockState:
-        """What :meth:`step` needs, built once per :meth:`OrderedDecoder.generate` call.
-
-        :param enc: ``(batch, n, n_embd)`` encoder representations in order positions
-        """
-        batch, n, _ = enc.shape
-        sa = self.self_attn
-        weight, bias = sa.fused_self_weights()
-        return BlockState(
-            KVCache(batch, sa.n_head, n, sa.head_dim, enc),
-            KVCache(batch, sa.n_head, n, sa.head_dim, enc),
-            self.cross_attn.project_queries(enc).split(1, dim=2),  # n x (batch, n_head, 1, head_dim)
-            weight,
-            bias,
-        )
-
-    def step(self, x: th.Tensor, enc_k: th.Tensor, k: int, state: BlockState) -> th.Tensor:
-        """:meth:`forward` at position ``k`` only: ``x`` and ``enc_k`` are ``(batch, n_embd)``."""
-        batch, n_embd = x.shape
-        sa, ca = self.self_attn, self.cross_attn
-        q, kv = F.linear(x, state.self_weight, state.self_bias).split((n_embd, 2 * n_embd), dim=1)
-        x = _layer_norm(self.ln1, x + sa.step(q.view(batch, sa.n_head, 1, sa.head_dim), kv, state.self_cache))
-        kv = F.linear(x, ca.key_value.weight, ca.key_value.bias)  # (batch, 2 * n_embd)
-        x = _layer_norm(self.ln2, enc_k + ca.step(state.cross_queries[k], kv, state.cross_cache))
-        return _layer_norm(self.ln3, x + _mlp(self.mlp, x))
-
-
-class BlockState(NamedTuple):
-    """What one :class:`DecoderBlock` keeps between decoding positions."""
-
-    self_cache: KVCache
-    cross_cache: KVCache
-    cross_queries: tuple[th.Tensor, ...]  # per position (batch, n_head, 1, head_dim)
-    self_weight: th.Tensor  # (3 * n_embd, n_embd): query and key/value weights stacked
-    self_bias: th.Tensor  # (3 * n_embd,)
-
-
-def _layer_norm(ln: nn.LayerNorm, x: th.Tensor) -> th.Tensor:
-    return F.layer_norm(x, ln.normalized_shape, ln.weight, ln.bias, ln.eps)
-
-
-def _gelu(act: nn.GELU, x: th.Tensor) -> th.Tensor:
-    return F.gelu(x, approximate=act.approximate)
-
 
 def _linear(layer: nn.Linear, x: th.Tensor) -> th.Tensor:
     return F.linear(x, layer.weight, layer.bias)
-
-
-def _mlp(mlp: nn.Sequential, x: th.Tensor) -> th.Tensor:
-    """``Linear -> GELU -> Linear`` of :func:`~sb3_rpmat.nn.encoder.mlp`, without module dispatch."""
-    first, act, second = cast(nn.Linear, mlp[0]), cast(nn.GELU, mlp[1]), cast(nn.Linear, mlp[2])
-    return _linear(second, _gelu(act, _linear(first, x)))
 
 
 class DecodeOutput(NamedTuple):
@@ -223,8 +171,9 @@ class OrderedDecoder(nn.Module):
         """Sample actions position by position in ``order``.
 
         The two modes differ only in how a position's action-head output is computed; sampling
-        and the log-probabilities (computed once for all positions, by the distribution class
-        :meth:`evaluate` uses) are shared. A mask of all ones is dropped (it changes no number).
+        (the noise of all positions is drawn at once) and the log-probabilities (computed once
+        for all positions, by the distribution class :meth:`evaluate` uses) are shared. A mask
+        of all ones is dropped (it changes no number).
 
         :param o_hat: ``(batch, n, n_embd)`` agent-indexed
         :param order: ``(batch, n)``: ``order[:, k]`` is the agent acting at position ``k``
@@ -240,26 +189,42 @@ class OrderedDecoder(nn.Module):
         if mask is not None and bool((mask == 1).all()):
             mask = None
         mask_sorted = None if mask is None else to_order(mask, order)
-        mask_at = (None,) * n if mask_sorted is None else mask_sorted.unbind(1)
         step = self._cached_steps(enc) if mode == "cache" else self._recomputed_steps(enc)
         log_std = None if self.discrete else cast(th.Tensor, self.action_head.log_std)
-        std = None if log_std is None else log_std.exp().expand(batch, self.action_dim)  # as MaskedDiagGaussian.sample
+        # The noise of every position is drawn at once and each position only adds its share:
+        # discrete, Gumbel noise plus MASKED_LOGIT at unavailable actions (argmax of logits +
+        # Gumbel is an exact categorical sample); continuous, std * N(0, 1) (times the dim mask).
+        noise_at: tuple[th.Tensor | None, ...] = (None,) * n
+        dim_mask_at: tuple[th.Tensor | None, ...] = (None,) * n
+        if self.discrete:
+            noise = None if deterministic else sample_gumbel(enc.new_empty(batch, n, self.action_dim))
+            if mask_sorted is not None:
+                blocked = th.where(mask_sorted > 0.5, 0.0, MASKED_LOGIT)
+                noise = blocked if noise is None else noise + blocked
+            if noise is not None:
+                noise_at = noise.split(1, dim=1)  # (batch, 1, A) each
+        else:
+            assert log_std is not None
+            if not deterministic:
+                noise_at = (th.randn(batch, n, self.action_dim, dtype=enc.dtype, device=enc.device)
+                            * log_std.exp()).split(1, dim=1)
+            if mask_sorted is not None:
+                dim_mask_at = mask_sorted.split(1, dim=1)
         actions: list[th.Tensor] = []
         outputs: list[th.Tensor] = []
         action = None
-        for k in range(n):
-            out = step(k, action)  # (batch, A): logits or Gaussian means
-            mask_k = mask_at[k]
-            if std is None:
-                action = MaskedCategorical(out, mask_k).get_actions(deterministic)  # (batch,)
-            else:  # MaskedDiagGaussian.get_actions: th.normal draws the same numbers as mean + randn * std
-                action = out if deterministic else th.normal(out, std)
-                if mask_k is not None:
-                    action = action * mask_k
+        for k in range(n):  # a position's tensors are (batch, 1, ...)
+            out = step(k, action)  # (batch, 1, A): logits or Gaussian means
+            noise_k = noise_at[k]
+            action = out if noise_k is None else out + noise_k
+            if self.discrete:
+                action = action.argmax(-1)  # (batch, 1)
+            elif dim_mask_at[k] is not None:
+                action = action * dim_mask_at[k]
             actions.append(action)
             outputs.append(out)
-        acts = th.stack(actions, 1)  # (batch, n) or (batch, n, A), order positions
-        outs = th.stack(outputs, 1)  # (batch, n, A)
+        acts = th.cat(actions, 1)  # (batch, n) or (batch, n, A), order positions
+        outs = th.cat(outputs, 1)  # (batch, n, A)
         dist: AgentDistribution = (
             MaskedCategorical(outs, mask_sorted) if log_std is None else MaskedDiagGaussian(outs, log_std, mask_sorted)
         )
@@ -274,39 +239,11 @@ class OrderedDecoder(nn.Module):
 
         def step(k: int, previous: th.Tensor | None) -> th.Tensor:
             if previous is not None:
-                tokens[:, k] = self.action_token(previous)
-            return _linear(out_layer, self.features(tokens[:, : k + 1], enc[:, : k + 1])[:, k])
+                tokens[:, k : k + 1] = self.action_token(previous)
+            return _linear(out_layer, self.features(tokens[:, : k + 1], enc[:, : k + 1])[:, k : k + 1])
 
         return step
 
     def _cached_steps(self, enc: th.Tensor) -> StepFn:
-        """Incremental decoding: each block's keys/values of earlier positions are kept."""
-        batch = enc.shape[0]
-        blocks = [cast(DecoderBlock, block) for block in self.blocks]
-        states = [block.start(enc) for block in blocks]
-        enc_at = enc.unbind(1)  # per position (batch, n_embd)
-        start = self.ln_in(self.token_embed(self.start_token(batch, enc)))  # (batch, n_embd)
-        embed, act = cast(nn.Linear, self.token_embed[0]), cast(nn.GELU, self.token_embed[1])
-        head, head_act = cast(nn.Linear, self.head[0]), cast(nn.GELU, self.head[1])
-        head_norm = cast(nn.LayerNorm, self.head[2])
-        out_layer = cast(nn.Linear, self.action_head.net)
-        # An action token is [action, 0]: its start flag contributes nothing, and a one-hot
-        # action picks one column of the weight, so both are a smaller op with the same numbers.
-        if self.discrete:
-            table = embed.weight[:, : self.action_dim].t().contiguous()  # (A, n_embd)
-
-            def embed_action(action: th.Tensor) -> th.Tensor:
-                return F.embedding(action, table)
-        else:
-            weight = embed.weight[:, : self.action_dim].contiguous()  # (n_embd, A)
-
-            def embed_action(action: th.Tensor) -> th.Tensor:
-                return F.linear(action, weight)
-
-        def step(k: int, previous: th.Tensor | None) -> th.Tensor:
-            x = start if previous is None else _layer_norm(self.ln_in, _gelu(act, embed_action(previous)))
-            for block, state in zip(blocks, states):
-                x = block.step(x, enc_at[k], k, state)
-            return _linear(out_layer, _layer_norm(head_norm, _gelu(head_act, _linear(head, x))))
-
-        return step
+        """Incremental decoding with refolded weights and per-layer key/value caches."""
+        return incremental(self, enc)

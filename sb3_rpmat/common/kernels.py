@@ -1,0 +1,26 @@
+"""Kernel choice for the small tensors of acting.
+
+On a CPU, PyTorch routes some float operations (GELU among them) through oneDNN, whose per-call
+set-up dominates at rollout sizes: a GELU of ``(8, 1, 64)`` takes 8.5 us through oneDNN and
+1.3 us through PyTorch's own kernel on this project's 2-core machine
+(``benchmarks/generation.py`` measures the effect on ``act``). :func:`native_kernels` turns oneDNN
+off for a block of code and restores the previous setting after it; GPUs are unaffected.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import torch as th
+
+
+@contextmanager
+def native_kernels() -> Iterator[None]:
+    """Context in which CPU operations use PyTorch's own kernels instead of oneDNN."""
+    previous = th.backends.mkldnn.enabled
+    th.backends.mkldnn.enabled = False
+    try:
+        yield
+    finally:
+        th.backends.mkldnn.enabled = previous
