@@ -5,7 +5,9 @@ a full ``history_len`` window; one GRU step for ``rpmat_recurrent``), RGCA score
 order and the autoregressive decoder (the MAT preset has a fixed order and no role encoder or
 scorer). The two decoding modes of the same weights take turns in interleaved rounds
 (``decode="cache"``: keys/values kept, one token per position; ``decode="recompute"``: the decoder
-rerun on the whole prefix at every position, as the official MAT does).
+rerun on the whole prefix at every position, as the official MAT does). The calls are timed as a
+rollout makes them, inside ``decoder.fixed_weights()``: the cached mode folds its weights once
+(the split reports that one-off cost as ``fold``; outside a rollout every call pays it).
 Sizes are ant8x1's (obs 40, act 1, n_embd 64, 1 block, 1 head);
 observations are synthetic tensors with the joint env's keys, so any ``n_agents`` works.
 
@@ -28,6 +30,7 @@ from gymnasium import spaces
 
 from sb3_rpmat.common.kernels import native_kernels
 from sb3_rpmat.distributions import PlackettLuce
+from sb3_rpmat.nn.incremental import IncrementalDecoder
 from sb3_rpmat.policies import RPMATPolicy
 from sb3_rpmat.presets import get_spec
 
@@ -120,8 +123,10 @@ def parts(policy: RPMATPolicy, obs, history, length, device: th.device, rounds: 
             "decoder cache": sync(lambda: policy.decoder.generate(o_hat, order, mask, mode="cache")),
             "decoder recompute": sync(lambda: policy.decoder.generate(o_hat, order, mask, mode="recompute")),
             "act cache": act_fn(policy, "cache", obs, history, length, device),
+            "fold": sync(lambda: IncrementalDecoder(policy.decoder, o_hat.shape[0], o_hat.shape[1], o_hat)),
         }
-        times = interleaved(variants, rounds, calls=2)
+        with policy.decoder.fixed_weights():
+            times = interleaved(variants, rounds, calls=2)
     out = {k: float(np.median(v)) * 1e3 for k, v in times.items()}
     out["roles+scores"] -= out["encoder"]  # _encode runs the encoder too
     # the rest of a cached act call: the order's Plackett-Luce sample and log-prob, outputs
@@ -195,7 +200,8 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
         history, length = full_history(policy, obs)
         diffs[f"{algo}/n={n}/batch={batch}"] = agreement(policy, obs, history, length)
         calls = max(1, int(round(8 * 8 / (n * batch) * 4)))  # a few calls per sample at the small sizes
-        times = interleaved({m: act_fn(policy, m, obs, history, length, device) for m in MODES}, rounds, calls)
+        with policy.decoder.fixed_weights():  # as in a rollout: the cached mode folds its weights once
+            times = interleaved({m: act_fn(policy, m, obs, history, length, device) for m in MODES}, rounds, calls)
         for mode in MODES:
             samples[(algo, n, batch, mode)] = times[mode]
         if algo in ("rpmat", "rpmat_recurrent") and batch == 8:

@@ -165,38 +165,39 @@ class RPMAT(PPO):
         callback.on_rollout_start()
         n_agents = self.policy.n_agents
         obs_tensor = cast(TensorDict, obs_as_tensor(self._last_obs, self.device))  # type: ignore[arg-type]
-        for _ in range(n_rollout_steps):
-            out = self.policy.act(obs_tensor, self._history, self._history_length)
-            actions = out.actions.cpu().numpy()
-            new_obs, rewards, dones, infos = env.step(self._env_actions(actions))
-            self.num_timesteps += env.num_envs
-            callback.update_locals(locals())
-            if not callback.on_step():
-                return False
-            self._update_info_buffer(infos, dones)
+        with self.policy.decoder.fixed_weights():  # no update inside a rollout: fold once
+            for _ in range(n_rollout_steps):
+                out = self.policy.act(obs_tensor, self._history, self._history_length)
+                actions = out.actions.cpu().numpy()
+                new_obs, rewards, dones, infos = env.step(self._env_actions(actions))
+                self.num_timesteps += env.num_envs
+                callback.update_locals(locals())
+                if not callback.on_step():
+                    return False
+                self._update_info_buffer(infos, dones)
 
-            agent_rewards = np.repeat(rewards.astype(np.float32)[:, None], n_agents, axis=1)
-            for idx, done in enumerate(dones):
-                terminal_obs = infos[idx].get("terminal_observation")
-                if done and terminal_obs is not None and infos[idx].get("TimeLimit.truncated", False):
-                    # time limit: bootstrap each agent with its own value of the last observation
-                    term = cast(TensorDict, obs_as_tensor({k: v[None] for k, v in terminal_obs.items()}, self.device))
-                    agent_rewards[idx] += self.gamma * self.policy.agent_values(term)[0].cpu().numpy()
+                agent_rewards = np.repeat(rewards.astype(np.float32)[:, None], n_agents, axis=1)
+                for idx, done in enumerate(dones):
+                    terminal_obs = infos[idx].get("terminal_observation")
+                    if done and terminal_obs is not None and infos[idx].get("TimeLimit.truncated", False):
+                        # time limit: bootstrap each agent with its own value of the last observation
+                        term = cast(TensorDict, obs_as_tensor({k: v[None] for k, v in terminal_obs.items()}, self.device))
+                        agent_rewards[idx] += self.gamma * self.policy.agent_values(term)[0].cpu().numpy()
 
-            rollout_buffer.add(
-                self._last_obs,  # type: ignore[arg-type]
-                actions, agent_rewards, self._last_episode_starts, out.agent_values, out.agent_log_probs,
-                out.order, out.order_log_prob, out.role_noise, self._history_length,
-                self.policy.stored_role_state(self._history),
-            )
-            self._last_obs = new_obs  # type: ignore[assignment]
-            self._last_episode_starts = dones
-            obs_tensor = cast(TensorDict, obs_as_tensor(new_obs, self.device))  # type: ignore[arg-type]
-            if self._history is not None:
-                starts = th.as_tensor(dones, device=self.device)
-                self._history, self._history_length = self.policy.advance_history(
-                    self._history, self._history_length, obs_tensor["obs"], starts
+                rollout_buffer.add(
+                    self._last_obs,  # type: ignore[arg-type]
+                    actions, agent_rewards, self._last_episode_starts, out.agent_values, out.agent_log_probs,
+                    out.order, out.order_log_prob, out.role_noise, self._history_length,
+                    self.policy.stored_role_state(self._history),
                 )
+                self._last_obs = new_obs  # type: ignore[assignment]
+                self._last_episode_starts = dones
+                obs_tensor = cast(TensorDict, obs_as_tensor(new_obs, self.device))  # type: ignore[arg-type]
+                if self._history is not None:
+                    starts = th.as_tensor(dones, device=self.device)
+                    self._history, self._history_length = self.policy.advance_history(
+                        self._history, self._history_length, obs_tensor["obs"], starts
+                    )
 
         last_values = self.policy.agent_values(obs_tensor)
         rollout_buffer.compute_returns_and_advantage(last_values=last_values, dones=dones)

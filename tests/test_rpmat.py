@@ -75,9 +75,10 @@ def test_causality_later_actions_do_not_change_earlier_log_probs(discrete):
         assert not th.allclose(new_pos[:, k + 1 :], base_pos[:, k + 1 :], atol=1e-4)  # successors see it
 
 
+@pytest.mark.parametrize("n_head,n_block", [(1, 1), (2, 2), (4, 1)])
 @pytest.mark.parametrize("discrete", [True, False])
-def test_kv_cache_equals_full_recompute(discrete):
-    decoder = OrderedDecoder(3, discrete, n_embd=32, n_head=2, n_block=2)
+def test_kv_cache_equals_full_recompute(discrete, n_head, n_block):
+    decoder = OrderedDecoder(3, discrete, n_embd=32, n_head=n_head, n_block=n_block)
     o_hat, order, mask = _decoder_inputs(discrete)
     th.manual_seed(7)
     cached = decoder.generate(o_hat, order, mask, mode="cache")
@@ -92,6 +93,73 @@ def test_kv_cache_equals_full_recompute(discrete):
     if discrete:
         chosen = mask.gather(-1, cached.actions.unsqueeze(-1))
         assert (chosen == 1).all()
+
+
+@pytest.mark.parametrize("discrete", [True, False])
+def test_kv_cache_follows_weight_updates(discrete):
+    """Cached decoding refolds the weights after every change, except inside fixed_weights()."""
+    decoder = OrderedDecoder(3, discrete, n_embd=32, n_head=1, n_block=1)
+    o_hat, order, mask = _decoder_inputs(discrete)
+
+    def greedy(mode: str = "cache", rows: int = 4) -> th.Tensor:  # actions and log-probs, flat
+        out = decoder.generate(o_hat[:rows], order[:rows], mask[:rows], deterministic=True, mode=mode)
+        return th.cat([out.actions.float().flatten(1), out.log_prob], dim=1)
+
+    first = decoder.generate(o_hat, order, mask, deterministic=True)
+    before = greedy()
+
+    def update(fused: bool) -> None:
+        optimizer = th.optim.Adam(decoder.parameters(), lr=0.05, fused=fused)  # fused: no version bumps
+        loss, _ = decoder.evaluate(o_hat, order, first.actions, mask)
+        optimizer.zero_grad()
+        (-loss.sum()).backward()
+        optimizer.step()
+
+    saved = {k: v.clone() for k, v in decoder.state_dict().items()}
+    for fused in (False, True):
+        update(fused)
+        cached = greedy()
+        assert not th.allclose(cached, before, atol=1e-3)  # the step changed the policy
+        assert th.allclose(cached, greedy("recompute"), atol=1e-5)
+    decoder.load_state_dict(saved)
+    assert th.allclose(greedy(), before, atol=1e-6)
+
+    with decoder.fixed_weights():  # a rollout: folded once per batch size, then reused
+        kept = greedy()
+        assert th.allclose(greedy(rows=2), kept[:2], atol=1e-6)
+        states = dict(decoder.kept_incremental or {})
+        assert len(states) == 2
+        assert greedy().equal(kept)
+        assert all(decoder.kept_incremental[key] is state for key, state in states.items())  # reused
+        update(True)  # weights change after the block
+    assert decoder.kept_incremental is None
+    fresh = greedy()
+    assert th.allclose(fresh, greedy("recompute"), atol=1e-5)
+    assert not th.allclose(fresh, kept, atol=1e-3)
+
+
+@pytest.mark.parametrize("discrete", [True, False])
+def test_generated_actions_follow_the_conditionals(discrete):
+    """The pre-drawn sampling noise gives samples of each position's own distribution."""
+    decoder = OrderedDecoder(3, discrete, n_embd=16, n_head=1, n_block=1, log_std_init=-0.5)
+    batch = 4000
+    o_hat = th.randn(1, 2, 16).expand(batch, -1, -1)
+    order = th.tensor([1, 0]).expand(batch, -1)
+    mask = th.tensor([[1.0, 0.0, 1.0], [1.0, 1.0, 1.0]]).expand(batch, -1, -1) if discrete else None
+    th.manual_seed(3)
+    out = decoder.generate(o_hat, order, mask)
+    first = out.actions[:, 1]  # agent 1 acts first: its conditional does not depend on anyone
+    feats = decoder.features(decoder.shifted_tokens(to_order(out.actions[:1], order[:1])), to_order(o_hat[:1], order[:1]))
+    dist = decoder.distribution(feats, None if mask is None else to_order(mask[:1], order[:1]))
+    if discrete:
+        probs = dist.logits[0, 0].exp()
+        freq = th.bincount(first, minlength=3).float() / batch
+        assert th.allclose(freq, probs, atol=0.03), (freq, probs)
+        assert (out.actions[:, 0] != 1).all()  # agent 0's action 1 is masked
+    else:
+        mean, std = dist.mean[0, 0], dist.log_std[0, 0].exp()
+        assert th.allclose(first.mean(0), mean, atol=0.05)
+        assert th.allclose(first.std(0), std, rtol=0.08)
 
 
 @pytest.mark.parametrize("preset", ["rpmat", "pmat", "rpmat_fix"])

@@ -24,7 +24,9 @@ Tokens have ``action_dim + 1`` entries: the action (one-hot when discrete) and a
 
 from __future__ import annotations
 
-from typing import NamedTuple, cast
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any, NamedTuple, cast
 
 import torch as th
 import torch.nn.functional as F
@@ -111,6 +113,20 @@ class OrderedDecoder(nn.Module):
         self.blocks = nn.ModuleList(DecoderBlock(n_embd, n_head) for _ in range(n_block))
         self.head = nn.Sequential(nn.Linear(n_embd, n_embd), nn.GELU(), nn.LayerNorm(n_embd))
         self.action_head = AgentActionHead(n_embd, action_dim, discrete, log_std_init)
+        #: folded weights kept by :func:`~sb3_rpmat.nn.incremental.incremental` inside
+        #: :meth:`fixed_weights` (``None`` outside)
+        self.kept_incremental: dict[Any, Any] | None = None
+
+    @contextmanager
+    def fixed_weights(self) -> Iterator[None]:
+        """Promise that the weights do not change inside the block (a rollout): cached decoding
+        then refolds them once instead of at every :meth:`generate` call."""
+        outer = self.kept_incremental
+        self.kept_incremental = {} if outer is None else outer
+        try:
+            yield
+        finally:
+            self.kept_incremental = outer
 
     # tokens ------------------------------------------------------------------------------------
     def start_token(self, batch: int, like: th.Tensor) -> th.Tensor:

@@ -147,12 +147,10 @@ def _norm_args(ln: nn.LayerNorm) -> tuple:
 
 class IncrementalDecoder:
     """An :class:`~sb3_rpmat.nn.decoder.OrderedDecoder`'s refolded weights and caches for one
-    batch size and number of agents; get it from :func:`incremental`, which reuses it while the
-    decoder's parameters are unchanged (a whole rollout between two updates)."""
+    batch size and number of agents (see :func:`incremental` for when it is reused)."""
 
     def __init__(self, decoder: OrderedDecoder, batch: int, n: int, like: th.Tensor) -> None:
-        self.parameters = list(decoder.parameters())
-        self.key = self.key_of(batch, n, like)
+        self.key = key_of(batch, n, like)
         self.blocks = [_Block(cast("DecoderBlock", block), batch, n, like) for block in decoder.blocks]
         embed = cast(nn.Linear, decoder.token_embed[0])
         self.embed_gelu = cast(nn.GELU, decoder.token_embed[1]).approximate
@@ -168,11 +166,6 @@ class IncrementalDecoder:
         self.head_norm = _norm_args(cast(nn.LayerNorm, decoder.head[2]))
         out_layer = cast(nn.Linear, decoder.action_head.net)
         self.out = (out_layer.weight, out_layer.bias)
-
-    def key_of(self, batch: int, n: int, like: th.Tensor) -> tuple:
-        """What the folded weights and caches depend on. A parameter's ``_version`` changes with
-        every in-place update (optimizer step, ``load_state_dict``)."""
-        return batch, n, like.dtype, like.device, [p._version for p in self.parameters]
 
     def _embed(self, pre: th.Tensor) -> th.Tensor:
         """Token features from the embedding's pre-activations: ``LN(GELU(.))``."""
@@ -201,17 +194,26 @@ class IncrementalDecoder:
         return step
 
 
+def key_of(batch: int, n: int, like: th.Tensor) -> tuple:
+    """What the caches depend on besides the weights."""
+    return batch, n, like.dtype, like.device
+
+
 def incremental(decoder: OrderedDecoder, enc: th.Tensor) -> StepFn:
     """The step function of :meth:`OrderedDecoder.generate`'s ``mode="cache"`` on ``enc``.
 
-    The refolded weights and the caches are kept on the decoder and rebuilt only when the batch
-    size, the number of agents, the device or a parameter's value changes.
+    The weights are refolded at every call, except inside
+    :meth:`OrderedDecoder.fixed_weights` (a rollout), where the folded weights and caches of
+    the first call are reused by the calls with the same batch size and number of agents.
+    (Parameter version counters cannot tell when to refold: fused optimizers do not bump them.)
 
     :param enc: ``(batch, n, n_embd)`` encoder representations in order positions
     """
     batch, n, _ = enc.shape
-    state: IncrementalDecoder | None = getattr(decoder, "_incremental", None)
-    if state is None or state.key != state.key_of(batch, n, enc):
+    kept = decoder.kept_incremental
+    state = None if kept is None else kept.get(key_of(batch, n, enc))
+    if state is None:
         state = IncrementalDecoder(decoder, batch, n, enc)
-        decoder._incremental = state
+        if kept is not None:
+            kept[state.key] = state
     return state.steps(enc)
