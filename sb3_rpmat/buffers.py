@@ -116,24 +116,34 @@ class RPMATRolloutBuffer(DictRolloutBuffer):
         role_noise: th.Tensor | None,
         history_length: th.Tensor | None,
         role_state: th.Tensor | None = None,
+        envs: slice | None = None,
     ) -> None:
-        """Store one step of ``n_envs`` transitions (tensors are the policy's ActOutput fields)."""
-        pos = self.pos
+        """Store one step of ``n_envs`` transitions (tensors are the policy's ActOutput fields).
+
+        :param envs: store only these envs' part of the step (the arguments hold those envs
+            only) and stay at this step; :meth:`end_step` moves on once every part is stored
+        """
+        pos, part = self.pos, slice(None) if envs is None else envs
         for key in self.observations:
-            self.observations[key][pos] = np.asarray(obs[key]).reshape(self.observations[key].shape[1:])
-        self.actions[pos] = np.asarray(action).reshape(self.actions.shape[1:])
-        self.agent_rewards[pos] = agent_rewards
-        self.episode_starts[pos] = episode_start
-        self.agent_values[pos] = agent_values.cpu().numpy()
-        self.agent_log_probs[pos] = agent_log_probs.cpu().numpy()
-        self.orders[pos] = order.cpu().numpy()
-        self.order_log_probs[pos] = order_log_prob.cpu().numpy()
+            self.observations[key][pos, part] = np.asarray(obs[key]).reshape(self.observations[key][pos, part].shape)
+        self.actions[pos, part] = np.asarray(action).reshape(self.actions[pos, part].shape)
+        self.agent_rewards[pos, part] = agent_rewards
+        self.episode_starts[pos, part] = episode_start
+        self.agent_values[pos, part] = agent_values.cpu().numpy()
+        self.agent_log_probs[pos, part] = agent_log_probs.cpu().numpy()
+        self.orders[pos, part] = order.cpu().numpy()
+        self.order_log_probs[pos, part] = order_log_prob.cpu().numpy()
         if self.role_noise is not None and role_noise is not None:
-            self.role_noise[pos] = role_noise.cpu().numpy()
+            self.role_noise[pos, part] = role_noise.cpu().numpy()
         if history_length is not None:
-            self.history_length[pos] = history_length.cpu().numpy()
+            self.history_length[pos, part] = history_length.cpu().numpy()
         if self.role_state is not None and role_state is not None:
-            self.role_state[pos] = role_state.cpu().numpy()
+            self.role_state[pos, part] = role_state.cpu().numpy()
+        if envs is None:
+            self.end_step()
+
+    def end_step(self) -> None:
+        """Move to the next step (after :meth:`add` stored every env's part of this one)."""
         self.pos += 1
         if self.pos == self.buffer_size:
             self.full = True

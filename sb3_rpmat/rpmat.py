@@ -32,6 +32,7 @@ from stable_baselines3.common.utils import explained_variance, obs_as_tensor
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_rpmat.buffers import RPMATRolloutBuffer, RPMATRolloutSamples
+from sb3_rpmat.common.batched_subproc import env_groups
 from sb3_rpmat.common.spaces import space_shape
 from sb3_rpmat.policies import RPMATPolicy, TensorDict
 
@@ -49,6 +50,8 @@ class RPMAT(PPO):
     :param clip_range_rank: clip range of the rank ratio (``None``: same as ``clip_range``)
     :param normalize_values: train the value head on running-normalised targets (MAT's ValueNorm)
     :param huber_delta: Huber loss threshold for the value loss (``None``: squared error)
+    :param overlap_rollout: with a ``BatchedSubprocVecEnv`` of several workers, act for one
+        worker's envs while the others step (same transitions, less waiting)
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -81,6 +84,7 @@ class RPMAT(PPO):
         clip_range_rank: float | None = None,
         normalize_values: bool = True,
         huber_delta: float | None = 10.0,
+        overlap_rollout: bool = True,
         **kwargs: Any,
     ) -> None:
         for name, value in (("rank_coef", rank_coef), ("distinct_coef", distinct_coef),
@@ -94,6 +98,7 @@ class RPMAT(PPO):
         self.clip_range_rank = clip_range_rank
         self.normalize_values = normalize_values
         self.huber_delta = huber_delta
+        self.overlap_rollout = overlap_rollout
         self._history: th.Tensor | None = None
         self._history_length: th.Tensor | None = None
         #: max |ratio - 1| (and |value change|) on the first minibatch of the last train() call
@@ -144,6 +149,17 @@ class RPMAT(PPO):
             actions = np.clip(actions, self.action_space.low, self.action_space.high)
         return actions
 
+    def _agent_rewards(self, rewards: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]) -> np.ndarray:
+        """The team reward per agent, with each agent's bootstrap at a time limit."""
+        agent_rewards = np.repeat(rewards.astype(np.float32)[:, None], self.policy.n_agents, axis=1)
+        for idx, done in enumerate(dones):
+            terminal_obs = infos[idx].get("terminal_observation")
+            if done and terminal_obs is not None and infos[idx].get("TimeLimit.truncated", False):
+                # time limit: bootstrap each agent with its own value of the last observation
+                term = cast(TensorDict, obs_as_tensor({k: v[None] for k, v in terminal_obs.items()}, self.device))
+                agent_rewards[idx] += self.gamma * self.policy.agent_values(term)[0].cpu().numpy()
+        return agent_rewards
+
     def collect_rollouts(  # type: ignore[override]
         self,
         env: VecEnv,
@@ -155,6 +171,9 @@ class RPMAT(PPO):
 
         Follows the structure of SB3's ``OnPolicyAlgorithm.collect_rollouts`` (callbacks, info
         buffer, time-limit bootstrapping), with per-agent values and the role-history window.
+        With a :class:`~sb3_rpmat.common.batched_subproc.BatchedSubprocVecEnv` of several
+        workers (``overlap_rollout``), the policy acts for one worker's envs while the others
+        step (:meth:`_collect_overlapped`).
         """
         assert self._last_obs is not None, "No previous observation was provided"
         assert self._last_episode_starts is not None
@@ -163,46 +182,134 @@ class RPMAT(PPO):
         if self._history is not None and not self.policy.recurrent_roles:
             rollout_buffer.set_history_prefix(self._history[:, :-1].cpu().numpy())
         callback.on_rollout_start()
-        n_agents = self.policy.n_agents
-        obs_tensor = cast(TensorDict, obs_as_tensor(self._last_obs, self.device))  # type: ignore[arg-type]
+        groups = env_groups(env) if self.overlap_rollout else None
         with self.policy.decoder.fixed_weights():  # no update inside a rollout: fold once
-            for _ in range(n_rollout_steps):
-                out = self.policy.act(obs_tensor, self._history, self._history_length)
-                actions = out.actions.cpu().numpy()
-                new_obs, rewards, dones, infos = env.step(self._env_actions(actions))
-                self.num_timesteps += env.num_envs
-                callback.update_locals(locals())
-                if not callback.on_step():
-                    return False
-                self._update_info_buffer(infos, dones)
-
-                agent_rewards = np.repeat(rewards.astype(np.float32)[:, None], n_agents, axis=1)
-                for idx, done in enumerate(dones):
-                    terminal_obs = infos[idx].get("terminal_observation")
-                    if done and terminal_obs is not None and infos[idx].get("TimeLimit.truncated", False):
-                        # time limit: bootstrap each agent with its own value of the last observation
-                        term = cast(TensorDict, obs_as_tensor({k: v[None] for k, v in terminal_obs.items()}, self.device))
-                        agent_rewards[idx] += self.gamma * self.policy.agent_values(term)[0].cpu().numpy()
-
-                rollout_buffer.add(
-                    self._last_obs,  # type: ignore[arg-type]
-                    actions, agent_rewards, self._last_episode_starts, out.agent_values, out.agent_log_probs,
-                    out.order, out.order_log_prob, out.role_noise, self._history_length,
-                    self.policy.stored_role_state(self._history),
-                )
-                self._last_obs = new_obs  # type: ignore[assignment]
-                self._last_episode_starts = dones
-                obs_tensor = cast(TensorDict, obs_as_tensor(new_obs, self.device))  # type: ignore[arg-type]
-                if self._history is not None:
-                    starts = th.as_tensor(dones, device=self.device)
-                    self._history, self._history_length = self.policy.advance_history(
-                        self._history, self._history_length, obs_tensor["obs"], starts
-                    )
-
+            if groups is None:
+                done = self._collect_serial(env, callback, rollout_buffer, n_rollout_steps)
+            else:
+                done = self._collect_overlapped(env, callback, rollout_buffer, n_rollout_steps, groups)
+        if not done:
+            return False
+        obs_tensor = cast(TensorDict, obs_as_tensor(self._last_obs, self.device))  # type: ignore[arg-type]
         last_values = self.policy.agent_values(obs_tensor)
-        rollout_buffer.compute_returns_and_advantage(last_values=last_values, dones=dones)
+        rollout_buffer.compute_returns_and_advantage(last_values=last_values, dones=self._last_episode_starts)
         callback.update_locals(locals())
         callback.on_rollout_end()
+        return True
+
+    def _advance_history(self, obs: th.Tensor, dones: np.ndarray, envs: slice | None = None) -> None:
+        """Append the new observations of ``envs`` (all: ``None``) to the role history."""
+        if self._history is None or self._history_length is None:
+            return
+        starts = th.as_tensor(dones, device=self.device)
+        if envs is None:
+            self._history, self._history_length = self.policy.advance_history(
+                self._history, self._history_length, obs, starts
+            )
+        else:
+            self._history[envs], self._history_length[envs] = self.policy.advance_history(
+                self._history[envs], self._history_length[envs], obs, starts
+            )
+
+    def _collect_serial(
+        self, env: VecEnv, callback: BaseCallback, rollout_buffer: RPMATRolloutBuffer, n_rollout_steps: int
+    ) -> bool:
+        """Act for all envs, step them all, store, repeat."""
+        obs_tensor = cast(TensorDict, obs_as_tensor(self._last_obs, self.device))  # type: ignore[arg-type]
+        for _ in range(n_rollout_steps):
+            out = self.policy.act(obs_tensor, self._history, self._history_length)
+            actions = out.actions.cpu().numpy()
+            new_obs, rewards, dones, infos = env.step(self._env_actions(actions))
+            self.num_timesteps += env.num_envs
+            callback.update_locals(locals())
+            if not callback.on_step():
+                return False
+            self._update_info_buffer(infos, dones)
+            rollout_buffer.add(
+                self._last_obs,  # type: ignore[arg-type]
+                actions, self._agent_rewards(rewards, dones, infos), self._last_episode_starts, out.agent_values,
+                out.agent_log_probs, out.order, out.order_log_prob, out.role_noise, self._history_length,
+                self.policy.stored_role_state(self._history),
+            )
+            self._last_obs = new_obs  # type: ignore[assignment]
+            self._last_episode_starts = dones
+            obs_tensor = cast(TensorDict, obs_as_tensor(new_obs, self.device))  # type: ignore[arg-type]
+            self._advance_history(obs_tensor["obs"], dones)
+        return True
+
+    def _collect_overlapped(
+        self,
+        env: VecEnv,
+        callback: BaseCallback,
+        rollout_buffer: RPMATRolloutBuffer,
+        n_rollout_steps: int,
+        groups: list[slice],
+    ) -> bool:
+        """The rollout with each group's env step in flight while the policy acts for the next group.
+
+        At every step, group by group: wait for the group's previous step (store it, advance its
+        history), act on its new observation and send the actions. Callbacks run once per step
+        of all envs, when its last group has come back (the next step's actions of the earlier
+        groups are then already sent). The same transitions are stored as by the serial loop;
+        only the random numbers are drawn per group.
+        """
+        assert isinstance(self._last_obs, dict) and self._last_episode_starts is not None
+        obs = {key: np.array(value) for key, value in self._last_obs.items()}  # current, written per group
+        starts = np.array(self._last_episode_starts, dtype=bool)
+        sent: list[tuple[Any, ...] | None] = [None] * len(groups)
+
+        def act(group: int, part: slice) -> None:
+            obs_part = {key: value[part].copy() for key, value in obs.items()}
+            obs_tensor = cast(TensorDict, obs_as_tensor(obs_part, self.device))
+            history = None if self._history is None else self._history[part]
+            length = None if self._history_length is None else self._history_length[part].clone()
+            out = self.policy.act(obs_tensor, history, length)
+            actions = out.actions.cpu().numpy()
+            env.step_group_async(group, self._env_actions(actions))  # type: ignore[attr-defined]
+            sent[group] = (obs_part, actions, starts[part].copy(), out, length, self.policy.stored_role_state(history))
+
+        def receive(group: int, part: slice) -> tuple[np.ndarray, np.ndarray, list[dict[str, Any]]]:
+            new_obs, rewards, dones, infos = env.step_group_wait(group)  # type: ignore[attr-defined]
+            record = sent[group]
+            assert record is not None
+            obs_part, actions, starts_part, out, length, role_state = record
+            sent[group] = None
+            rollout_buffer.add(
+                obs_part, actions, self._agent_rewards(rewards, dones, infos), starts_part, out.agent_values,
+                out.agent_log_probs, out.order, out.order_log_prob, out.role_noise, length, role_state, envs=part,
+            )
+            for key in obs:
+                obs[key][part] = new_obs[key]
+            starts[part] = dones
+            self._advance_history(th.as_tensor(new_obs["obs"], device=self.device), dones, part)
+            return rewards, dones, infos
+
+        for step in range(n_rollout_steps + 1):
+            results = []
+            for group, part in enumerate(groups):
+                if step > 0:
+                    results.append(receive(group, part))
+                if step < n_rollout_steps:
+                    act(group, part)
+            if step == 0:
+                continue
+            rollout_buffer.end_step()
+            rewards = np.concatenate([r for r, _, _ in results])
+            dones = np.concatenate([d for _, d, _ in results])
+            infos = [info for _, _, part_infos in results for info in part_infos]
+            self.num_timesteps += env.num_envs
+            callback.update_locals(locals())
+            if not callback.on_step():
+                for group, record in enumerate(sent):  # let the steps in flight land
+                    if record is not None:
+                        new_obs, _, group_dones, _ = env.step_group_wait(group)  # type: ignore[attr-defined]
+                        for key in obs:
+                            obs[key][groups[group]] = new_obs[key]
+                        starts[groups[group]] = group_dones
+                self._last_obs, self._last_episode_starts = obs, starts  # type: ignore[assignment]
+                return False
+            self._update_info_buffer(infos, dones)
+        self._last_obs, self._last_episode_starts = obs, starts  # type: ignore[assignment]
         return True
 
     # update ------------------------------------------------------------------------------------

@@ -14,55 +14,81 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import traceback
 from collections.abc import Callable, Sequence
 from multiprocessing.connection import Connection
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 from stable_baselines3.common.vec_env.base_vec_env import CloudpickleWrapper, VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
 
+class WorkerError(RuntimeError):
+    """An env raised inside a :class:`BatchedSubprocVecEnv` worker (the message has its traceback)."""
+
+
+def _answer(venv: DummyVecEnv, cmd: str, data: Any) -> Any:
+    """What a worker's ``DummyVecEnv`` returns for one command."""
+    if cmd == "step":
+        venv.step_async(data)
+        return venv.step_wait()
+    if cmd == "reset":
+        seeds, options = data
+        venv._seeds, venv._options = list(seeds), list(options)
+        obs = venv.reset()
+        return obs, venv.reset_infos
+    if cmd == "call":  # (kind, name, args, kwargs, local indices)
+        kind, name, args, kwargs, indices = data
+        if kind == "get_attr":
+            return venv.get_attr(name, indices)
+        if kind == "set_attr":
+            return venv.set_attr(name, args[0], indices)
+        if kind == "env_method":
+            return venv.env_method(name, *args, indices=indices, **kwargs)
+        if kind == "env_is_wrapped":
+            return venv.env_is_wrapped(args[0], indices)
+        raise ValueError(f"unknown call {kind!r}")
+    if cmd == "render":
+        return venv.get_images()
+    if cmd == "spaces":
+        return venv.observation_space, venv.action_space
+    raise ValueError(f"unknown command {cmd!r}")
+
+
 def _serve(remote: Connection, parent: Connection, env_fns: CloudpickleWrapper) -> None:
-    """Worker loop: a ``DummyVecEnv`` of this worker's envs answers one command per message."""
+    """Worker loop: a ``DummyVecEnv`` of this worker's envs answers one command per message.
+
+    Answers are ``(True, result)``, or ``(False, (exception, traceback text))`` when the envs
+    raised: the worker stays up and the main process re-raises.
+    """
     parent.close()
     venv = DummyVecEnv(env_fns.var)
     try:
         while True:
             cmd, data = remote.recv()
-            if cmd == "step":
-                venv.step_async(data)
-                remote.send(venv.step_wait())
-            elif cmd == "reset":
-                seeds, options = data
-                venv._seeds, venv._options = list(seeds), list(options)
-                obs = venv.reset()
-                remote.send((obs, venv.reset_infos))
-            elif cmd == "call":  # (kind, name, args, kwargs, local indices)
-                kind, name, args, kwargs, indices = data
-                if kind == "get_attr":
-                    remote.send(venv.get_attr(name, indices))
-                elif kind == "set_attr":
-                    remote.send(venv.set_attr(name, args[0], indices))
-                elif kind == "env_method":
-                    remote.send(venv.env_method(name, *args, indices=indices, **kwargs))
-                elif kind == "env_is_wrapped":
-                    remote.send(venv.env_is_wrapped(args[0], indices))
-                else:
-                    raise ValueError(f"unknown call {kind!r}")
-            elif cmd == "render":
-                remote.send(venv.get_images())
-            elif cmd == "spaces":
-                remote.send((venv.observation_space, venv.action_space))
-            elif cmd == "close":
+            if cmd == "close":
                 venv.close()
                 remote.close()
                 return
-            else:
-                raise ValueError(f"unknown command {cmd!r}")
+            try:
+                answer: tuple[bool, Any] = (True, _answer(venv, cmd, data))
+            except Exception as exc:  # noqa: BLE001 - sent to the main process, which raises
+                answer = (False, (exc, traceback.format_exc()))
+            remote.send(answer)
     except (EOFError, KeyboardInterrupt):
         venv.close()
+
+
+def _receive(remote: Connection) -> Any:
+    ok, result = remote.recv()
+    if not ok:
+        exc, text = result
+        if isinstance(exc, AttributeError):  # VecEnv callers (has_attr, wrappers) expect this type
+            raise AttributeError(f"{exc} (in a BatchedSubprocVecEnv worker)") from None
+        raise WorkerError(f"an env raised in a BatchedSubprocVecEnv worker:\n{text}") from exc
+    return result
 
 
 def _concat(parts: Sequence[Any]) -> Any:
@@ -109,10 +135,10 @@ class BatchedSubprocVecEnv(VecEnv):
             work_remote.close()
             self.remotes.append(remote)
             self.processes.append(proc)
-        self.waiting = False
+        self.in_flight = [False] * n_workers
         self.closed = False
         self.remotes[0].send(("spaces", None))
-        observation_space, action_space = self.remotes[0].recv()
+        observation_space, action_space = _receive(self.remotes[0])
         super().__init__(n_envs, observation_space, action_space)
 
     @property
@@ -121,20 +147,36 @@ class BatchedSubprocVecEnv(VecEnv):
 
     # stepping ---------------------------------------------------------------------------------
     def step_async(self, actions: np.ndarray) -> None:
-        for remote, part in zip(self.remotes, self.slices):
-            remote.send(("step", actions[part]))
-        self.waiting = True
+        for group, part in enumerate(self.slices):
+            self.step_group_async(group, actions[part])
 
     def step_wait(self) -> VecEnvStepReturn:
-        results = [remote.recv() for remote in self.remotes]
-        self.waiting = False
+        results = [self.step_group_wait(group) for group in range(self.n_workers)]
         obs, rewards, dones, infos = zip(*results)
         return _concat(obs), np.concatenate(rewards), np.concatenate(dones), [i for part in infos for i in part]
+
+    def step_group_async(self, group: int, actions: np.ndarray) -> None:
+        """Send actions to the envs of one worker, ``self.slices[group]`` (``actions`` for those only)."""
+        if self.in_flight[group]:
+            raise RuntimeError(f"group {group} is still stepping: call step_group_wait({group}) first")
+        self.remotes[group].send(("step", actions))
+        self.in_flight[group] = True
+
+    def step_group_wait(self, group: int) -> VecEnvStepReturn:
+        """The step results of one worker's envs."""
+        if not self.in_flight[group]:
+            raise RuntimeError(f"group {group} has no step in flight")
+        self.in_flight[group] = False
+        return _receive(self.remotes[group])
+
+    @property
+    def waiting(self) -> bool:
+        return any(self.in_flight)
 
     def reset(self) -> VecEnvObs:
         for remote, part in zip(self.remotes, self.slices):
             remote.send(("reset", (self._seeds[part], self._options[part])))
-        results = [remote.recv() for remote in self.remotes]
+        results = [_receive(remote) for remote in self.remotes]
         self.reset_infos = [info for _, infos in results for info in infos]
         self._reset_seeds()
         self._reset_options()
@@ -154,8 +196,15 @@ class BatchedSubprocVecEnv(VecEnv):
         for worker, local in groups:
             self.remotes[worker].send(("call", (kind, name, args, kwargs, local)))
         out: list[Any] = []
-        for worker, _ in groups:
-            result = self.remotes[worker].recv()
+        answers = []
+        for worker, _ in groups:  # receive every answer before raising one's error
+            try:
+                answers.append((True, _receive(self.remotes[worker])))
+            except Exception as exc:  # noqa: BLE001
+                answers.append((False, exc))
+        for ok, result in answers:
+            if not ok:
+                raise result
             if result is not None:
                 out.extend(result)
         return out
@@ -177,15 +226,65 @@ class BatchedSubprocVecEnv(VecEnv):
             return [None] * self.num_envs
         for remote in self.remotes:
             remote.send(("render", None))
-        return [img for remote in self.remotes for img in remote.recv()]
+        return [img for remote in self.remotes for img in _receive(remote)]
 
     def close(self) -> None:
         if self.closed:
             return
-        for remote in self.remotes:
-            if self.waiting:
-                remote.recv()
+        for group, remote in enumerate(self.remotes):
+            if self.in_flight[group]:
+                remote.recv()  # the step in flight; its result or error no longer matters
             remote.send(("close", None))
         for proc in self.processes:
             proc.join()
         self.closed = True
+
+
+class GroupedVecNormalize(VecNormalize):
+    """``VecNormalize`` whose group steps (of a :class:`BatchedSubprocVecEnv`) are normalised too.
+
+    A group step updates the statistics with that group's observations and its slice of the
+    discounted returns, as a whole step does with all envs.
+    """
+
+    def step_group_async(self, group: int, actions: np.ndarray) -> None:
+        cast(BatchedSubprocVecEnv, self.venv).step_group_async(group, actions)
+
+    def step_group_wait(self, group: int) -> VecEnvStepReturn:
+        part = cast(BatchedSubprocVecEnv, self.venv).slices[group]
+        obs, rewards, dones, infos = cast(BatchedSubprocVecEnv, self.venv).step_group_wait(group)
+        if isinstance(self.old_obs, dict):
+            for key in self.old_obs:
+                self.old_obs[key][part] = obs[key]
+        elif self.old_obs is not None and len(self.old_obs) == self.num_envs:
+            self.old_obs[part] = obs
+        if self.old_reward is not None and len(self.old_reward) == self.num_envs:
+            self.old_reward[part] = rewards
+        if self.training and self.norm_obs:
+            if isinstance(obs, dict) and isinstance(self.obs_rms, dict):
+                for key in self.obs_rms:
+                    self.obs_rms[key].update(obs[key])
+            else:
+                self.obs_rms.update(obs)
+        normalized = self.normalize_obs(obs)
+        if self.training:
+            self.returns[part] = self.returns[part] * self.gamma + rewards
+            self.ret_rms.update(self.returns[part])
+        scaled = self.normalize_reward(rewards)
+        for idx, done in enumerate(dones):
+            if done and "terminal_observation" in infos[idx]:
+                infos[idx]["terminal_observation"] = self.normalize_obs(infos[idx]["terminal_observation"])
+        self.returns[part][dones] = 0
+        return normalized, scaled, dones, infos
+
+
+def env_groups(env: VecEnv) -> list[slice] | None:
+    """The env slices ``env`` can step separately, or ``None`` (one group, or another wrapper chain).
+
+    Only a :class:`BatchedSubprocVecEnv` with several workers, bare or inside a
+    :class:`GroupedVecNormalize`, qualifies: any other wrapper would be bypassed by a group step.
+    """
+    inner = env.venv if isinstance(env, GroupedVecNormalize) else env
+    if type(inner) is BatchedSubprocVecEnv and inner.n_workers > 1:
+        return list(inner.slices)
+    return None

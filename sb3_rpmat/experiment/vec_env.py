@@ -14,7 +14,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
 
 import envs
-from sb3_rpmat.common.batched_subproc import BatchedSubprocVecEnv
+from sb3_rpmat.common.batched_subproc import BatchedSubprocVecEnv, GroupedVecNormalize
 from sb3_rpmat.experiment.errors import ExperimentError
 
 #: the first of these info keys becomes ``info["is_success"]``, which EvalCallback saves as ``successes``
@@ -24,7 +24,7 @@ SUCCESS_KEYS = ("won", "score")
 VEC_ENVS: dict[str, type[VecEnv]] = {"dummy": DummyVecEnv, "subproc": SubprocVecEnv, "batched": BatchedSubprocVecEnv}
 
 
-class JointVecNormalize(VecNormalize):
+class JointVecNormalize(GroupedVecNormalize):
     """``VecNormalize`` for the joint env: ``obs`` and ``state`` are normalised, the one-hot agent ids are not.
 
     The joint env ends every agent's ``obs`` row with its one-hot id. ``VecNormalize`` keeps
