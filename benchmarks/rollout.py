@@ -11,7 +11,9 @@ Definitions (env ant8x1):
 
 Two vec envs (``--vec-envs``), each row says which: ``subproc`` is SB3's ``SubprocVecEnv`` (one
 process per env), ``batched`` is :class:`sb3_rpmat.common.batched_subproc.BatchedSubprocVecEnv`
-(one process per core, each stepping its share of the envs; ``train.py --vec-env batched``).
+(one process per core, each stepping its share of the envs; ``train.py --vec-env batched``), on
+which RPMAT acts for one worker's envs while the other worker steps (``batched-serial``: the same
+env with ``overlap_rollout=False``). ``env %`` there is the time spent waiting for a group.
 
 env-steps/s counts the steps of all envs; ``ratio`` is the median over rounds of the rate over
 the raw rate measured in the same round (``vs vec random`` likewise). The workers are forked
@@ -60,7 +62,7 @@ def raw_runner(env_name: str, seed: int):
 
 
 def vec_env(kind: str, env_name: str, n_envs: int) -> VecEnv:
-    cls = {"subproc": SubprocVecEnv, "batched": BatchedSubprocVecEnv}[kind]
+    cls = {"subproc": SubprocVecEnv, "batched": BatchedSubprocVecEnv, "batched-serial": BatchedSubprocVecEnv}[kind]
     return cls([lambda: envs.make_env(env_name)] * n_envs, start_method="fork")
 
 
@@ -79,10 +81,14 @@ def vec_random_runner(venv: VecEnv, seed: int):
     return run
 
 
-def rollout_runner(algo: str, venv: VecEnv, n_steps: int, seed: int, device: th.device):
-    model = make_model(algo, venv, seed=seed, device=device, n_steps=n_steps, batch_size=n_steps * venv.num_envs)
+def rollout_runner(algo: str, venv: VecEnv, n_steps: int, seed: int, device: th.device, overlap: bool = True):
+    extra = {} if algo == "mappo" else {"overlap_rollout": overlap}
+    model = make_model(algo, venv, seed=seed, device=device, n_steps=n_steps, batch_size=n_steps * venv.num_envs,
+                       **extra)
     split: dict[str, float] = defaultdict(float)
     model.env.step = timed(model.env.step, split, "env.step")
+    if algo != "mappo" and overlap and hasattr(venv, "step_group_wait"):  # waits for one group at a time
+        venv.step_group_wait = timed(venv.step_group_wait, split, "env.step")
     if hasattr(model.policy, "act"):
         model.policy.act = timed(model.policy.act, split, "policy")
     else:
@@ -122,7 +128,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
                 runners[label] = vec_random_runner(venv, args.seed)
             else:
                 runners[label], algo_splits[label] = rollout_runner(label.split(" [")[0], venv, n_steps, args.seed,
-                                                                    device)
+                                                                    device, overlap="serial" not in label)
         counts = {"raw": steps}  # raw steps one env; the vec envs step all of them
         for name, run in runners.items():  # warm-up
             run(max(1, counts.get(name, n_steps) // 4))
@@ -175,8 +181,10 @@ if __name__ == "__main__":
     p.add_argument("--algos", nargs="+", default=["rpmat", "rpmat_recurrent", "mappo"],
                    help="presets whose rollouts are timed")
     p.add_argument("--n-envs", nargs="+", type=int, default=[8, 16, 32], help="vec env sizes")
-    p.add_argument("--vec-envs", nargs="+", choices=["subproc", "batched"], default=["subproc", "batched"],
-                   help="subproc: SB3's SubprocVecEnv (a process per env); batched: BatchedSubprocVecEnv")
+    p.add_argument("--vec-envs", nargs="+", choices=["subproc", "batched", "batched-serial"],
+                   default=["subproc", "batched", "batched-serial"],
+                   help="subproc: SB3's SubprocVecEnv (a process per env); batched: BatchedSubprocVecEnv with the "
+                        "overlapped rollout; batched-serial: the same env, RPMAT's serial rollout loop")
     p.add_argument("--steps-per-rollout", type=int, default=1024, help="env steps per timed sample (all envs)")
     p.add_argument("--rounds", type=int, default=4, help="interleaved rounds")
     p.add_argument("--seed", type=int, default=0, help="seed")
