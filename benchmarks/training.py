@@ -19,6 +19,7 @@ Writes ``benchmarks/results/training.json``. Target (issue 5): RPMAT >= 0.5x MAP
 from __future__ import annotations
 
 import argparse
+import contextlib
 import time
 from collections import defaultdict
 from collections.abc import Callable
@@ -31,6 +32,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 import envs
 from sb3_rpmat import make_model
+from sb3_rpmat.common.kernels import native_kernels
 
 
 def timed(fn: Callable, store: dict[str, float], key: str) -> Callable:
@@ -81,17 +83,32 @@ def minibatch_update(model) -> dict[str, Callable[[], None]]:
             surrogate = th.min(ratio * adv, ratio.clamp(0.8, 1.2) * adv).mean()
             return -surrogate + 0.5 * (batch.returns - values.flatten()).pow(2).mean() - 0.0 * entropy.mean()
 
+    # RPMAT.train runs under native_kernels(); plain PPO (MAPPO) with PyTorch's defaults
+    kernels = native_kernels if hasattr(model, "compute_losses") else contextlib.nullcontext
+
     def forward() -> None:
-        with th.no_grad():
+        with th.no_grad(), kernels():
             loss()
 
     def step() -> None:
-        policy.optimizer.zero_grad()
-        loss().backward()
-        th.nn.utils.clip_grad_norm_(policy.parameters(), model.max_grad_norm)
-        policy.optimizer.step()
+        with kernels():
+            policy.optimizer.zero_grad()
+            loss().backward()
+            th.nn.utils.clip_grad_norm_(policy.parameters(), model.max_grad_norm)
+            policy.optimizer.step()
 
     return {"forward": forward, "forward+backward+step": step}
+
+
+def minibatch_flops(model) -> float:
+    """Matmul / attention FLOPs of one minibatch's forward + backward (``torch.utils.flop_counter``)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    run = minibatch_update(model)["forward+backward+step"]
+    counter = FlopCounterMode(display=False)
+    with counter:
+        run()
+    return float(counter.get_total_flops())
 
 
 def rpmat_minibatch_parts(model) -> dict[str, Callable[[], None]]:
@@ -110,8 +127,9 @@ def rpmat_minibatch_parts(model) -> dict[str, Callable[[], None]]:
 
     def backward(fn: Callable[[], th.Tensor]) -> Callable[[], None]:
         def run() -> None:
-            policy.zero_grad()
-            fn().sum().backward()
+            with native_kernels():
+                policy.zero_grad()
+                fn().sum().backward()
 
         return run
 
@@ -166,6 +184,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
         t = interleaved(minibatch_update(model), 3 if args.quick else 10, calls=2)
         minibatch[algo] = {k: float(np.median(v)) * 1e3 for k, v in t.items()}
 
+    flops = {algo: minibatch_flops(model) for algo, (model, _) in models.items()}
     parts = {}
     for algo in models:
         if getattr(models[algo][0].policy, "role_encoder", None) is not None:
@@ -177,7 +196,10 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
           f"{args.rounds} interleaved rounds; ms/call = one learn() call, ratio = env-steps/s / {base}'s")
     print_table(rows, extra=("rollout %", "update %", "policy %", "env %"))
     for algo, d in minibatch.items():
-        print(f"  one minibatch of {args.batch_size} ({algo}): " + ", ".join(f"{k} {v:.2f} ms" for k, v in d.items()))
+        rate = flops[algo] / (d["forward+backward+step"] * 1e-3) / 1e9
+        print(f"  one minibatch of {args.batch_size} ({algo}): " + ", ".join(f"{k} {v:.2f} ms" for k, v in d.items())
+              + f"; {flops[algo] / 1e6:.1f} MFLOP (matmuls, forward + backward) = {rate:.1f} GFLOP/s, "
+              f"{flops[algo] / flops[base]:.1f}x {base}'s")
     for algo, d in parts.items():
         print(f"  {algo} minibatch, forward+backward per network (ms): "
               + ", ".join(f"{k} {v:.2f}" for k, v in d.items()))
@@ -187,7 +209,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
             targets.append(check(f"{algo} env-steps/s / mappo env-steps/s",
                                  median_ratio(rollout / np.asarray(walls[algo]), rollout / np.asarray(walls["mappo"])),
                                  0.5, at_least=True))
-    payload = {"args": vars(args), "rows": rows, "split": splits, "minibatch_ms": minibatch,
+    payload = {"args": vars(args), "rows": rows, "split": splits, "minibatch_ms": minibatch, "minibatch_flops": flops,
                "rpmat_minibatch_forward_backward_ms": parts,
                "learn_seconds": walls, "targets": targets}
     write_json("training", args, payload)

@@ -36,6 +36,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
 from sb3_rpmat.common.agent_distributions import AgentActionHead, AgentDistribution, actions_to_agents
+from sb3_rpmat.common.kernels import adam_kwargs
 from sb3_rpmat.common.spaces import joint_space_dims
 
 CRITICS = ("central", "local")
@@ -127,7 +128,7 @@ class MAPPOPolicy(ActorCriticPolicy):
             log_std_init=log_std_init,
             normalize_images=normalize_images,
             optimizer_class=optimizer_class,
-            optimizer_kwargs=optimizer_kwargs,
+            optimizer_kwargs=adam_kwargs(optimizer_class, optimizer_kwargs),
         )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:

@@ -26,7 +26,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 
 from sb3_rpmat.common.agent_distributions import sample_gumbel
-from sb3_rpmat.common.kernels import native_kernels
+from sb3_rpmat.common.kernels import adam_kwargs, native_kernels
 from sb3_rpmat.common.spaces import joint_space_dims, space_shape
 from sb3_rpmat.common.value_norm import ValueNormalizer
 from sb3_rpmat.distributions import PlackettLuce
@@ -143,7 +143,7 @@ class RPMATPolicy(ActorCriticPolicy):
             ortho_init=False,
             log_std_init=log_std_init,
             optimizer_class=optimizer_class,
-            optimizer_kwargs=optimizer_kwargs,
+            optimizer_kwargs=adam_kwargs(optimizer_class, optimizer_kwargs),
         )
 
     # construction ------------------------------------------------------------------------------

@@ -33,6 +33,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_rpmat.buffers import RPMATRolloutBuffer, RPMATRolloutSamples
 from sb3_rpmat.common.batched_subproc import env_groups
+from sb3_rpmat.common.kernels import native_kernels
 from sb3_rpmat.common.spaces import space_shape
 from sb3_rpmat.policies import RPMATPolicy, TensorDict
 
@@ -376,7 +377,11 @@ class RPMAT(PPO):
         return out
 
     def train(self) -> None:
-        """Several epochs of minibatch updates on the rollout (Eq 15)."""
+        """Several epochs of minibatch updates on the rollout (Eq 15), with the kernels acting uses."""
+        with native_kernels():
+            self._train()
+
+    def _train(self) -> None:
         policy = self.policy
         policy.set_training_mode(True)
         self._update_learning_rate(policy.optimizer)
