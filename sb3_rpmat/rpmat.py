@@ -228,7 +228,9 @@ class RPMAT(PPO):
             self._update_info_buffer(infos, dones)
             rollout_buffer.add(
                 self._last_obs,  # type: ignore[arg-type]
-                actions, self._agent_rewards(rewards, dones, infos), self._last_episode_starts, out.agent_values,
+                actions, self._agent_rewards(rewards, dones, infos),
+                self._last_episode_starts,  # type: ignore[arg-type]
+                out.agent_values,
                 out.agent_log_probs, out.order, out.order_log_prob, out.role_noise, self._history_length,
                 self.policy.stored_role_state(self._history),
             )

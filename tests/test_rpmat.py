@@ -149,7 +149,8 @@ def test_generated_actions_follow_the_conditionals(discrete):
     th.manual_seed(3)
     out = decoder.generate(o_hat, order, mask)
     first = out.actions[:, 1]  # agent 1 acts first: its conditional does not depend on anyone
-    feats = decoder.features(decoder.shifted_tokens(to_order(out.actions[:1], order[:1])), to_order(o_hat[:1], order[:1]))
+    tokens = decoder.shifted_tokens(to_order(out.actions[:1], order[:1]))
+    feats = decoder.features(tokens, to_order(o_hat[:1], order[:1]))
     dist = decoder.distribution(feats, None if mask is None else to_order(mask[:1], order[:1]))
     if discrete:
         probs = dist.logits[0, 0].exp()

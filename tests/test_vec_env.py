@@ -16,6 +16,10 @@ from sb3_rpmat import make_model
 from sb3_rpmat.common.batched_subproc import BatchedSubprocVecEnv, GroupedVecNormalize, env_groups
 from sb3_rpmat.experiment import JointVecNormalize
 
+# Workers are forked (a second to start, against ~2 s with forkserver). JAX, loaded by other test
+# modules, warns about forking its threads; the workers here run MuJoCo / numpy envs only.
+pytestmark = pytest.mark.filterwarnings("ignore:os.fork\\(\\) was called:RuntimeWarning")
+
 
 def _fns(n: int, factory=make_toy_reach) -> list:
     return [partial(factory) for _ in range(n)]

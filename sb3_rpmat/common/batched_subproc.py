@@ -130,7 +130,9 @@ class BatchedSubprocVecEnv(VecEnv):
         self.processes = []
         for part in self.slices:
             remote, work_remote = ctx.Pipe()
-            proc = ctx.Process(target=_serve, args=(work_remote, remote, CloudpickleWrapper(env_fns[part])), daemon=True)
+            proc = ctx.Process(  # type: ignore[attr-defined]
+                target=_serve, args=(work_remote, remote, CloudpickleWrapper(env_fns[part])), daemon=True
+            )
             proc.start()
             work_remote.close()
             self.remotes.append(remote)
@@ -215,7 +217,9 @@ class BatchedSubprocVecEnv(VecEnv):
     def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
         self._call("set_attr", attr_name, (value,), {}, indices)
 
-    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **method_kwargs: Any) -> list[Any]:
+    def env_method(
+        self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **method_kwargs: Any
+    ) -> list[Any]:
         return self._call("env_method", method_name, method_args, method_kwargs, indices)
 
     def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
@@ -252,11 +256,12 @@ class GroupedVecNormalize(VecNormalize):
 
     def step_group_wait(self, group: int) -> VecEnvStepReturn:
         part = cast(BatchedSubprocVecEnv, self.venv).slices[group]
-        obs, rewards, dones, infos = cast(BatchedSubprocVecEnv, self.venv).step_group_wait(group)
-        if isinstance(self.old_obs, dict):
+        raw, rewards, dones, infos = cast(BatchedSubprocVecEnv, self.venv).step_group_wait(group)
+        obs = cast("np.ndarray | dict[str, np.ndarray]", raw)
+        if isinstance(self.old_obs, dict) and isinstance(obs, dict):
             for key in self.old_obs:
                 self.old_obs[key][part] = obs[key]
-        elif self.old_obs is not None and len(self.old_obs) == self.num_envs:
+        elif isinstance(self.old_obs, np.ndarray) and len(self.old_obs) == self.num_envs:
             self.old_obs[part] = obs
         if self.old_reward is not None and len(self.old_reward) == self.num_envs:
             self.old_reward[part] = rewards
@@ -264,7 +269,7 @@ class GroupedVecNormalize(VecNormalize):
             if isinstance(obs, dict) and isinstance(self.obs_rms, dict):
                 for key in self.obs_rms:
                     self.obs_rms[key].update(obs[key])
-            else:
+            elif isinstance(obs, np.ndarray) and not isinstance(self.obs_rms, dict):
                 self.obs_rms.update(obs)
         normalized = self.normalize_obs(obs)
         if self.training:

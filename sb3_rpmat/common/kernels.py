@@ -19,11 +19,11 @@ import torch as th
 def native_kernels() -> Iterator[None]:
     """Context in which CPU operations use PyTorch's own kernels instead of oneDNN."""
     previous = th.backends.mkldnn.enabled
-    th.backends.mkldnn.enabled = False
+    th.backends.mkldnn.enabled = False  # type: ignore[assignment]
     try:
         yield
     finally:
-        th.backends.mkldnn.enabled = previous
+        th.backends.mkldnn.enabled = previous  # type: ignore[assignment]
 
 
 def adam_kwargs(optimizer_class: type[th.optim.Optimizer], optimizer_kwargs: dict | None) -> dict | None:

@@ -114,7 +114,8 @@ def make_env(
     kwargs = dict(env_kwargs or {}, **({"render_mode": render_mode} if render_mode else {}))
     check_env_name(name, kwargs)
     venv = make_vec_env(
-        partial(_make_env, name, kwargs), n_envs=n_envs, seed=seed, vec_env_cls=VEC_ENVS[vec_env],
+        partial(_make_env, name, kwargs), n_envs=n_envs, seed=seed,
+        vec_env_cls=VEC_ENVS[vec_env],  # type: ignore[arg-type]  # any VecEnv(env_fns) class works
         monitor_dir=None if monitor_dir is None else str(monitor_dir),
         monitor_kwargs={"override_existing": not append_monitor},
     )

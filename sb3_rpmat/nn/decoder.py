@@ -235,8 +235,10 @@ class OrderedDecoder(nn.Module):
             action = out if noise_k is None else out + noise_k
             if self.discrete:
                 action = action.argmax(-1)  # (batch, 1)
-            elif dim_mask_at[k] is not None:
-                action = action * dim_mask_at[k]
+            else:
+                dim_mask = dim_mask_at[k]
+                if dim_mask is not None:
+                    action = action * dim_mask
             actions.append(action)
             outputs.append(out)
         acts = th.cat(actions, 1)  # (batch, n) or (batch, n, A), order positions

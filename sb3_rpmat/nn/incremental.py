@@ -156,7 +156,8 @@ class IncrementalDecoder:
         self.embed_gelu = cast(nn.GELU, decoder.token_embed[1]).approximate
         self.ln_in = _norm_args(decoder.ln_in)
         n_actions = decoder.action_dim
-        self.start = self._embed(embed.weight[:, n_actions]).expand(batch, 1, -1).contiguous()  # the start flag's column
+        # the start token [0, ..., 0, 1] picks the start flag's column
+        self.start = self._embed(embed.weight[:, n_actions]).expand(batch, 1, -1).contiguous()
         # a one-hot action picks one column of the weight: tabulate all of them
         self.table = self._embed(embed.weight[:, :n_actions].t()) if decoder.discrete else None  # (A, n_embd)
         self.action_weight = embed.weight[:, :n_actions].contiguous()  # an action token's start flag is 0
