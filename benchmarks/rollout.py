@@ -19,7 +19,7 @@ env-steps/s counts the steps of all envs; ``ratio`` is the median over rounds of
 the raw rate measured in the same round (``vs vec random`` likewise). The workers are forked
 (``start_method="fork"``) so that they start in a second.
 
-    python benchmarks/rollout.py                 # n_envs 8, 16, 32; ~1-2 min
+    python benchmarks/rollout.py                 # n_envs 8, 16, 32, 40; ~3 min
     python benchmarks/rollout.py --quick
 
 Writes ``benchmarks/results/rollout.json``. Target (issue 5): rollout >= 0.7x raw.
@@ -180,7 +180,7 @@ if __name__ == "__main__":
     p.add_argument("--env", default="ant8x1", help="registered env (envs.list_envs())")
     p.add_argument("--algos", nargs="+", default=["rpmat", "rpmat_recurrent", "mappo"],
                    help="presets whose rollouts are timed")
-    p.add_argument("--n-envs", nargs="+", type=int, default=[8, 16, 32], help="vec env sizes")
+    p.add_argument("--n-envs", nargs="+", type=int, default=[8, 16, 32, 40], help="vec env sizes (40: MAT's MuJoCo setting)")
     p.add_argument("--vec-envs", nargs="+", choices=["subproc", "batched", "batched-serial"],
                    default=["subproc", "batched", "batched-serial"],
                    help="subproc: SB3's SubprocVecEnv (a process per env); batched: BatchedSubprocVecEnv with the "
