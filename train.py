@@ -20,7 +20,7 @@ import torch as th
 
 from sb3_rpmat import experiment
 from sb3_rpmat.experiment import ExperimentError
-from sb3_rpmat.presets import ALGOS, make_model
+from sb3_rpmat.presets import ALGOS, get_spec, make_model
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -33,7 +33,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     arg("--seed", type=int, default=None, help="random seed (default: drawn at random and saved in config.yml)")
     arg("-f", "--log-folder", default="logs", help="root of the run folders <log-folder>/<algo>/<env>_<k>/")
     arg("--n-envs", type=int, default=None, help="number of parallel training envs (default: the file's)")
-    arg("--vec-env", choices=sorted(experiment.VEC_ENVS), default="dummy", help="vectorised env class")
+    arg("--vec-env", choices=sorted(experiment.VEC_ENVS), default="dummy",
+        help="vectorised env: dummy (one process), subproc (SB3, a process per env) or batched (worker processes "
+             "with several envs each; the transformer presets act for one env group while the other steps)")
     arg("--eval-freq", type=int, default=None, help="evaluate every N env steps; <= 0 disables (default: the file's)")
     arg("--eval-episodes", type=int, default=None, help="episodes per evaluation (default: the file's)")
     arg("--save-freq", type=int, default=None, help="checkpoint every N env steps; <= 0 disables (default: the file's)")
@@ -99,9 +101,10 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict:
 
     # 3. envs: monitored training envs (+ normalisation), an evaluation env sharing the statistics
     stats = experiment.vecnormalize_path(checkpoint) if resume and hp.get("normalize") else None
+    overlap = get_spec(algo).algo.endswith(":RPMAT")  # the transformer presets act while envs step
     env = experiment.make_env(env_name, env_kwargs, n_envs, seed + done_steps, args.vec_env, monitor_dir=run_dir,
                               append_monitor=resume, normalize=bool(hp.get("normalize")),
-                              normalize_kwargs=hp.get("normalize_kwargs"), stats_path=stats)
+                              normalize_kwargs=hp.get("normalize_kwargs"), stats_path=stats, overlap=overlap)
     eval_freq, save_freq = int(hp.get("eval_freq", 0)), int(hp.get("save_freq", 0))
     eval_env = None
     if eval_freq > 0:

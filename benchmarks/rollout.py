@@ -9,11 +9,14 @@ Definitions (env ant8x1):
 * **rollout**: ``collect_rollouts`` of RPMAT (and of the MAPPO baseline, plain SB3 PPO) on its own
   vec env of the same size: policy forward, env step, buffer writes, GAE.
 
-Two vec envs (``--vec-envs``), each row says which: ``subproc`` is SB3's ``SubprocVecEnv`` (one
-process per env), ``batched`` is :class:`sb3_rpmat.common.batched_subproc.BatchedSubprocVecEnv`
-(one process per core, each stepping its share of the envs; ``train.py --vec-env batched``), on
-which RPMAT acts for one worker's envs while the other worker steps (``batched-serial``: the same
-env with ``overlap_rollout=False``). ``env %`` there is the time spent waiting for a group.
+Vec envs (``--vec-envs``), each row says which:
+
+* ``subproc``: SB3's ``SubprocVecEnv``, one process per env;
+* ``batched``: :class:`sb3_rpmat.common.batched_subproc.BatchedSubprocVecEnv` with one worker per
+  core, each stepping its share of the envs (``train.py --vec-env batched`` for MAPPO/IPPO);
+* ``overlap``: the same class with ``cores - 1`` workers and two env groups, on which RPMAT acts
+  for one group while the workers step the other (``train.py --vec-env batched`` for the
+  transformer presets). ``env %`` there is the time spent waiting for a group.
 
 env-steps/s counts the steps of all envs; ``ratio`` is the median over rounds of the rate over
 the raw rate measured in the same round (``vs vec random`` likewise). The workers are forked
@@ -40,7 +43,7 @@ from training import timed
 
 import envs
 from sb3_rpmat import make_model
-from sb3_rpmat.common.batched_subproc import BatchedSubprocVecEnv
+from sb3_rpmat.common.batched_subproc import BatchedSubprocVecEnv, batched_layout, env_groups
 
 
 def raw_runner(env_name: str, seed: int):
@@ -62,8 +65,10 @@ def raw_runner(env_name: str, seed: int):
 
 
 def vec_env(kind: str, env_name: str, n_envs: int) -> VecEnv:
-    cls = {"subproc": SubprocVecEnv, "batched": BatchedSubprocVecEnv, "batched-serial": BatchedSubprocVecEnv}[kind]
-    return cls([lambda: envs.make_env(env_name)] * n_envs, start_method="fork")
+    fns = [lambda: envs.make_env(env_name)] * n_envs
+    if kind == "subproc":
+        return SubprocVecEnv(fns, start_method="fork")
+    return BatchedSubprocVecEnv(fns, start_method="fork", **batched_layout(overlap=kind == "overlap"))
 
 
 def vec_random_runner(venv: VecEnv, seed: int):
@@ -81,13 +86,11 @@ def vec_random_runner(venv: VecEnv, seed: int):
     return run
 
 
-def rollout_runner(algo: str, venv: VecEnv, n_steps: int, seed: int, device: th.device, overlap: bool = True):
-    extra = {} if algo == "mappo" else {"overlap_rollout": overlap}
-    model = make_model(algo, venv, seed=seed, device=device, n_steps=n_steps, batch_size=n_steps * venv.num_envs,
-                       **extra)
+def rollout_runner(algo: str, venv: VecEnv, n_steps: int, seed: int, device: th.device):
+    model = make_model(algo, venv, seed=seed, device=device, n_steps=n_steps, batch_size=n_steps * venv.num_envs)
     split: dict[str, float] = defaultdict(float)
     model.env.step = timed(model.env.step, split, "env.step")
-    if algo != "mappo" and overlap and hasattr(venv, "step_group_wait"):  # waits for one group at a time
+    if env_groups(venv) is not None and algo != "mappo":  # the overlapped rollout waits for one group at a time
         venv.step_group_wait = timed(venv.step_group_wait, split, "env.step")
     if hasattr(model.policy, "act"):
         model.policy.act = timed(model.policy.act, split, "policy")
@@ -128,7 +131,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
                 runners[label] = vec_random_runner(venv, args.seed)
             else:
                 runners[label], algo_splits[label] = rollout_runner(label.split(" [")[0], venv, n_steps, args.seed,
-                                                                    device, overlap="serial" not in label)
+                                                                    device)
         counts = {"raw": steps}  # raw steps one env; the vec envs step all of them
         for name, run in runners.items():  # warm-up
             run(max(1, counts.get(name, n_steps) // 4))
@@ -181,10 +184,10 @@ if __name__ == "__main__":
     p.add_argument("--algos", nargs="+", default=["rpmat", "rpmat_recurrent", "mappo"],
                    help="presets whose rollouts are timed")
     p.add_argument("--n-envs", nargs="+", type=int, default=[8, 16, 32, 40], help="vec env sizes (40: MAT's MuJoCo setting)")
-    p.add_argument("--vec-envs", nargs="+", choices=["subproc", "batched", "batched-serial"],
-                   default=["subproc", "batched", "batched-serial"],
-                   help="subproc: SB3's SubprocVecEnv (a process per env); batched: BatchedSubprocVecEnv with the "
-                        "overlapped rollout; batched-serial: the same env, RPMAT's serial rollout loop")
+    p.add_argument("--vec-envs", nargs="+", choices=["subproc", "batched", "overlap"],
+                   default=["subproc", "batched", "overlap"],
+                   help="subproc: SB3's SubprocVecEnv (a process per env); batched: BatchedSubprocVecEnv, a worker "
+                        "per core; overlap: cores - 1 workers, two groups, RPMAT's overlapped rollout")
     p.add_argument("--steps-per-rollout", type=int, default=1024, help="env steps per timed sample (all envs)")
     p.add_argument("--rounds", type=int, default=4, help="interleaved rounds")
     p.add_argument("--seed", type=int, default=0, help="seed")

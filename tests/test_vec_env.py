@@ -44,14 +44,14 @@ def _step_both(a, b, steps: int, seed: int = 0) -> None:
             assert ia.get("TimeLimit.truncated") == ib.get("TimeLimit.truncated")
 
 
-@pytest.mark.parametrize("n_envs,n_workers", [(5, 2), (4, 3), (3, 1)])
-def test_batched_subproc_matches_dummy(n_envs, n_workers):
-    batched = BatchedSubprocVecEnv(_fns(n_envs), n_workers=n_workers, start_method="fork")
+@pytest.mark.parametrize("n_envs,n_workers,n_groups", [(5, 2, 1), (4, 3, 1), (3, 1, 1), (5, 2, 2), (4, 1, 3)])
+def test_batched_subproc_matches_dummy(n_envs, n_workers, n_groups):
+    batched = BatchedSubprocVecEnv(_fns(n_envs), n_workers=n_workers, n_groups=n_groups, start_method="fork")
     dummy = DummyVecEnv(_fns(n_envs))
     try:
-        assert batched.n_workers == n_workers
+        assert batched.n_workers == n_workers and batched.n_groups == n_groups
         sizes = [s.stop - s.start for s in batched.slices]
-        assert sum(sizes) == n_envs and max(sizes) - min(sizes) <= 1  # contiguous, near-equal
+        assert sum(sizes) == n_envs and max(sizes) - min(sizes) <= 1  # contiguous, near-equal groups
         for venv in (batched, dummy):
             venv.seed(7)
         first_a, first_b = batched.reset(), dummy.reset()
@@ -62,9 +62,11 @@ def test_batched_subproc_matches_dummy(n_envs, n_workers):
         # attributes and methods reach the right envs, in order
         assert batched.get_attr("n_agents") == dummy.get_attr("n_agents")
         batched.set_attr("tag", "x", indices=[0, n_envs - 1])
-        assert batched.get_attr("tag", indices=[n_envs - 1, 0]) == ["x", "x"]
-        with pytest.raises(AttributeError):
-            batched.get_attr("tag", indices=[1])
+        batched.set_attr("tag", "y", indices=[n_envs - 2])
+        assert batched.get_attr("tag", indices=[n_envs - 1, n_envs - 2, 0]) == ["x", "y", "x"]  # in the order asked
+        if n_envs > 3:  # env 1 has no tag
+            with pytest.raises(AttributeError):
+                batched.get_attr("tag", indices=[1])
         assert batched.env_method("get_wrapper_attr", "n_agents", indices=[n_envs - 1]) == [3]
         assert batched.env_is_wrapped(Monitor) == [False] * n_envs
     finally:
@@ -73,8 +75,10 @@ def test_batched_subproc_matches_dummy(n_envs, n_workers):
     assert all(not p.is_alive() for p in batched.processes)
 
 
-def test_group_steps_give_the_same_transitions_and_check_their_use():
-    grouped = BatchedSubprocVecEnv(_fns(4), n_workers=2, start_method="fork")
+@pytest.mark.parametrize("n_workers", [1, 2])
+def test_group_steps_give_the_same_transitions_and_check_their_use(n_workers):
+    """One worker holding both groups answers them in any order they are waited for."""
+    grouped = BatchedSubprocVecEnv(_fns(4), n_workers=n_workers, n_groups=2, start_method="fork")
     whole = BatchedSubprocVecEnv(_fns(4), n_workers=2, start_method="fork")
     try:
         for venv in (grouped, whole):
@@ -85,7 +89,7 @@ def test_group_steps_give_the_same_transitions_and_check_their_use():
             actions = rng.uniform(-1, 1, size=(4, *grouped.action_space.shape)).astype(np.float32)
             for g in (1, 0):  # any order
                 grouped.step_group_async(g, actions[grouped.slices[g]])
-            parts = [grouped.step_group_wait(g) for g in (0, 1)]
+            parts = [grouped.step_group_wait(g) for g in (0, 1)]  # not the order sent
             obs, rew, done, _ = whole.step(actions)
             np.testing.assert_array_equal(np.concatenate([p[0]["obs"] for p in parts]), obs["obs"])
             np.testing.assert_array_equal(np.concatenate([p[1] for p in parts]), rew)
@@ -95,6 +99,8 @@ def test_group_steps_give_the_same_transitions_and_check_their_use():
             grouped.step_group_async(0, actions[:2])
         with pytest.raises(RuntimeError, match="no step in flight"):
             grouped.step_group_wait(1)
+        with pytest.raises(RuntimeError, match="in flight"):
+            grouped.get_attr("n_agents")
     finally:
         grouped.close()  # waits for the step in flight
         whole.close()
@@ -102,7 +108,8 @@ def test_group_steps_give_the_same_transitions_and_check_their_use():
 
 def test_grouped_vec_normalize_keeps_the_statistics_of_whole_steps():
     norm_kwargs = dict(norm_reward=True, gamma=0.9)
-    grouped = JointVecNormalize(BatchedSubprocVecEnv(_fns(4), n_workers=2, start_method="fork"), **norm_kwargs)
+    grouped = JointVecNormalize(BatchedSubprocVecEnv(_fns(4), n_workers=1, n_groups=2, start_method="fork"),
+                                **norm_kwargs)
     whole = JointVecNormalize(BatchedSubprocVecEnv(_fns(4), n_workers=2, start_method="fork"), **norm_kwargs)
     try:
         for venv in (grouped, whole):
@@ -133,8 +140,8 @@ def test_grouped_vec_normalize_keeps_the_statistics_of_whole_steps():
 
 
 def test_env_groups_only_for_chains_that_pass_group_steps():
-    batched = BatchedSubprocVecEnv(_fns(4), n_workers=2, start_method="fork")
-    single = BatchedSubprocVecEnv(_fns(2), n_workers=1, start_method="fork")
+    batched = BatchedSubprocVecEnv(_fns(4), n_workers=1, n_groups=2, start_method="fork")
+    single = BatchedSubprocVecEnv(_fns(2), n_workers=2, start_method="fork")  # one group
     try:
         assert env_groups(batched) == [slice(0, 2), slice(2, 4)]
         assert env_groups(GroupedVecNormalize(batched)) == [slice(0, 2), slice(2, 4)]
@@ -170,7 +177,7 @@ def test_overlapped_rollout_stores_each_envs_own_trajectory(preset, normalize, o
     re-scores them with the rollout's numbers (history windows and states lined up); the
     serial loop (overlap off) stores the same kind of record."""
     factory = partial(make_order_game, episode_length=3)
-    venv = BatchedSubprocVecEnv([factory] * 4, n_workers=2 if overlap else 1, start_method="fork")
+    venv = BatchedSubprocVecEnv([factory] * 4, n_workers=1, n_groups=2 if overlap else 1, start_method="fork")
     env = JointVecNormalize(venv, norm_reward=False) if normalize else venv
     model = make_model(preset, env, seed=0, n_steps=10, batch_size=40, n_epochs=1, gamma=0.0,
                        policy_kwargs=dict(n_embd=16, history_len=3))
@@ -203,13 +210,13 @@ class _StopAt(BaseCallback):
 
 
 def test_overlapped_rollout_stopped_by_a_callback_leaves_no_step_in_flight():
-    venv = BatchedSubprocVecEnv([partial(make_order_game)] * 4, n_workers=2, start_method="fork")
+    venv = BatchedSubprocVecEnv([partial(make_order_game)] * 4, n_workers=2, n_groups=2, start_method="fork")
     model = make_model("rpmat", venv, seed=0, n_steps=10, batch_size=40, n_epochs=1,
                        policy_kwargs=dict(n_embd=16, history_len=3))
     try:
         _, callback = model._setup_learn(40, callback=_StopAt(3))
         assert not model.collect_rollouts(model.env, callback, model.rollout_buffer, n_rollout_steps=10)
-        assert model.num_timesteps == 12 and not any(venv.in_flight)
+        assert model.num_timesteps == 12 and not venv.waiting
         model.learn(40, reset_num_timesteps=False)  # and the env still works
     finally:
         venv.close()

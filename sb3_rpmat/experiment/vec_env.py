@@ -14,13 +14,14 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
 
 import envs
-from sb3_rpmat.common.batched_subproc import BatchedSubprocVecEnv, GroupedVecNormalize
+from sb3_rpmat.common.batched_subproc import BatchedSubprocVecEnv, GroupedVecNormalize, batched_layout
 from sb3_rpmat.experiment.errors import ExperimentError
 
 #: the first of these info keys becomes ``info["is_success"]``, which EvalCallback saves as ``successes``
 SUCCESS_KEYS = ("won", "score")
-#: ``--vec-env`` choices: one process (dummy), one process per env (SB3's subproc), or one process
-#: per core holding several envs each (batched, :class:`BatchedSubprocVecEnv`)
+#: ``--vec-env`` choices: one process (dummy), one process per env (SB3's subproc), or worker
+#: processes holding several envs each (batched, :class:`BatchedSubprocVecEnv`; laid out by
+#: :func:`~sb3_rpmat.common.batched_subproc.batched_layout` for an overlapped rollout or not)
 VEC_ENVS: dict[str, type[VecEnv]] = {"dummy": DummyVecEnv, "subproc": SubprocVecEnv, "batched": BatchedSubprocVecEnv}
 
 
@@ -93,6 +94,7 @@ def make_env(
     stats_path: Path | None = None,
     training: bool = True,
     render_mode: str | None = None,
+    overlap: bool = False,
 ) -> VecEnv:
     """The vectorised joint env: Monitor per env, then :class:`JointVecNormalize` if asked.
 
@@ -108,6 +110,8 @@ def make_env(
     :param stats_path: load the normalisation statistics from this file (implies ``normalize``)
     :param training: ``False`` freezes the statistics and reports raw rewards (evaluation)
     :param render_mode: passed to the env (``"rgb_array"`` for videos)
+    :param overlap: with ``vec_env="batched"``: lay the workers out for RPMAT's overlapped rollout
+        (``cores - 1`` workers, two env groups) instead of one worker per core
     """
     if vec_env not in VEC_ENVS:
         raise ExperimentError(f"--vec-env must be one of {', '.join(VEC_ENVS)}, got {vec_env!r}")
@@ -116,6 +120,7 @@ def make_env(
     venv = make_vec_env(
         partial(_make_env, name, kwargs), n_envs=n_envs, seed=seed,
         vec_env_cls=VEC_ENVS[vec_env],  # type: ignore[arg-type]  # any VecEnv(env_fns) class works
+        vec_env_kwargs=batched_layout(overlap) if vec_env == "batched" else None,
         monitor_dir=None if monitor_dir is None else str(monitor_dir),
         monitor_kwargs={"override_existing": not append_monitor},
     )
