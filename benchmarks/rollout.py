@@ -183,7 +183,8 @@ if __name__ == "__main__":
     p.add_argument("--env", default="ant8x1", help="registered env (envs.list_envs())")
     p.add_argument("--algos", nargs="+", default=["rpmat", "rpmat_recurrent", "mappo"],
                    help="presets whose rollouts are timed")
-    p.add_argument("--n-envs", nargs="+", type=int, default=[8, 16, 32, 40], help="vec env sizes (40: MAT's MuJoCo setting)")
+    p.add_argument("--n-envs", nargs="+", type=int, default=[8, 16, 32, 40],
+                   help="vec env sizes (40: MAT's MuJoCo setting)")
     p.add_argument("--vec-envs", nargs="+", choices=["subproc", "batched", "overlap"],
                    default=["subproc", "batched", "overlap"],
                    help="subproc: SB3's SubprocVecEnv (a process per env); batched: BatchedSubprocVecEnv, a worker "

@@ -45,15 +45,15 @@ def _answer(venvs: dict[int, DummyVecEnv], cmd: str, data: Any) -> Any:
         venvs[group].step_async(actions)
         return venvs[group].step_wait()
     if cmd == "reset":  # {group: (seeds, options)} -> {group: (obs, reset_infos)}
-        out = {}
+        reset: dict[int, Any] = {}
         for group, (seeds, options) in data.items():
             venv = venvs[group]
             venv._seeds, venv._options = list(seeds), list(options)
-            out[group] = (venv.reset(), venv.reset_infos)
-        return out
+            reset[group] = (venv.reset(), venv.reset_infos)
+        return reset
     if cmd == "call":  # (kind, name, args, kwargs, [(group, local index)]) -> one result per index
         kind, name, args, kwargs, targets = data
-        out = []
+        out: list[Any] = []
         for group, local in targets:
             venv = venvs[group]
             if kind == "get_attr":
