@@ -1,9 +1,10 @@
 """Action generation: the policy's rollout forward with the KV cache vs MAT-style full-prefix recompute.
 
-One call is ``RPMATPolicy.act`` on a batch of joint observations: encoder, role encoder (GRU over
-a full ``history_len`` window; one GRU step for ``rpmat_recurrent``), RGCA scores, Plackett-Luce
-order and the autoregressive decoder (the MAT preset has a fixed order and no role encoder or
-scorer). The two decoding modes of the same weights take turns in interleaved rounds
+One call is ``RPMATPolicy.act`` on a batch of joint observations: encoder, role vectors (read
+from the GRU states ``advance_history`` carries: the run of the window, or the recurrent state),
+RGCA scores, Plackett-Luce order and the autoregressive decoder (the MAT preset has a fixed order
+and no role encoder or scorer). The role GRU's own step happens in ``advance_history``, once
+per env step; the "rollout step" lines time ``advance_history`` + ``act`` in both modes too. The two decoding modes of the same weights take turns in interleaved rounds
 (``decode="cache"``: keys/values kept, one token per position; ``decode="recompute"``: the decoder
 rerun on the whole prefix at every position, as the official MAT does). The calls are timed as a
 rollout makes them, inside ``decoder.fixed_weights()``: the cached mode folds its weights once
@@ -85,6 +86,19 @@ def act_fn(policy: RPMATPolicy, mode: str, obs, history, length, device: th.devi
     def run() -> None:
         policy.decode = mode
         policy.act(obs, history, length)
+        synchronize(device)
+
+    return run
+
+
+def step_fn(policy: RPMATPolicy, mode: str, obs, history, length, device: th.device):
+    """A whole rollout step of the policy: ``advance_history`` (the role GRU's step) + ``act``."""
+    starts = th.zeros(obs["obs"].shape[0], dtype=th.bool, device=obs["obs"].device)
+
+    def run() -> None:
+        policy.decode = mode
+        hist, lens = policy.advance_history(history, length, obs["obs"], starts)
+        policy.act(obs, hist, lens)
         synchronize(device)
 
     return run
@@ -194,6 +208,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
     samples: dict[tuple, np.ndarray] = {}
     diffs: dict[str, float] = {}
     breakdown: dict[str, dict[str, float]] = {}
+    step_ratios: dict[str, dict[str, float]] = {}
     for algo, n, batch in cases:
         policy = build(algo, n, device)
         obs = observations(n, batch, device)
@@ -206,6 +221,14 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
             samples[(algo, n, batch, mode)] = times[mode]
         if algo in ("rpmat", "rpmat_recurrent") and batch == 8:
             breakdown[f"{algo} n={n}"] = parts(policy, obs, history, length, device, max(3, rounds // 2))
+            with policy.decoder.fixed_weights():
+                step_times = interleaved({m: step_fn(policy, m, obs, history, length, device) for m in MODES},
+                                         rounds, calls)
+            step_ratios[f"{algo} n={n}"] = {
+                "cache ms": float(np.median(step_times["cache"])) * 1e3,
+                "recompute ms": float(np.median(step_times["recompute"])) * 1e3,
+                "ratio": median_ratio(step_times["cache"], step_times["recompute"]),
+            }
         for mode in MODES:
             ms = float(np.median(times[mode])) * 1e3
             rows.append({
@@ -229,6 +252,9 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
     for key, d in breakdown.items():
         print(f"  RPMAT act() split, batch 8, {key} (ms): " + ", ".join(f"{p} {v:.2f}" for p, v in d.items())
               + f"; decoder alone cache/recompute {d['decoder cache'] / d['decoder recompute']:.3f}")
+    for key, d in step_ratios.items():
+        print(f"  rollout step (advance_history + act), batch 8, {key}: cache {d['cache ms']:.2f} ms, recompute "
+              f"{d['recompute ms']:.2f} ms, ratio {d['ratio']:.3f}")
     print(f"  cache vs recompute max |difference| (log-probs, actions): {max(diffs.values()):.2e}")
     ops = {f"n={n}": ops_per_position(n, 8, device) for n in args.agents}
     for key, d in ops.items():
@@ -256,7 +282,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
             targets.append(check(f"{algo} cache time n=32 / n=8, batch 8", float(scaling), 5.0))
     payload = {"args": vars(args), "rows": rows, "targets": targets, "rpmat_act_split_ms": breakdown,
                "cache_vs_recompute_max_abs_diff": diffs, "decoder_ops_per_position": ops,
-               "role_memory_rollout_step": memory}
+               "role_memory_rollout_step": memory, "rollout_step_cache_vs_recompute": step_ratios}
     write_json("generation", args, payload)
     return payload
 

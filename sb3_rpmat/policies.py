@@ -212,25 +212,55 @@ class RPMATPolicy(ActorCriticPolicy):
     ) -> tuple[th.Tensor, th.Tensor]:
         """Append the newest observation to a right-aligned window (or advance the carried state).
 
-        :param history: ``(batch, H, n, obs_dim)`` or ``None`` (nothing seen yet); with
+        :param history: ``None`` (nothing seen yet) or what the last call returned: with the
+            window memory ``(batch, H, n, obs_dim + role_hidden)``, each step's observation and
+            the role GRU run started at it (:meth:`_advance_runs`); with
             ``role_memory="recurrent"`` ``(batch, H, n, obs_dim + 2 * role_hidden)``: each step's
             observation, the role state before it and the state after it
         :param length: ``(batch,)`` episode steps in the window
         :param obs: ``(batch, n, obs_dim)`` the observation just received
         :param episode_start: ``(batch,)`` bool, True where ``obs`` starts an episode
         """
-        if self.recurrent_roles:
-            with native_kernels():
+        with native_kernels():
+            if self.recurrent_roles:
                 return self._advance_state(history, length, obs, episode_start)
-        batch = obs.shape[0]
+            if self.role_encoder is not None:
+                return self._advance_runs(history, length, obs, episode_start)
+        batch = obs.shape[0]  # no role encoder: a plain observation window
         if history is None or length is None:
             history = obs.new_zeros(batch, self.history_len, self.n_agents, self.obs_dim)
             length = th.zeros(batch, dtype=th.long, device=obs.device)
-        history = th.cat([history[:, 1:], obs.unsqueeze(1)], dim=1)
+        return th.cat([history[:, 1:], obs.unsqueeze(1)], dim=1), self._next_length(length, episode_start)
+
+    def _next_length(self, length: th.Tensor, episode_start: th.Tensor | None) -> th.Tensor:
+        """Episode steps inside the window after one more step (1 where an episode starts)."""
         length = (length + 1).clamp_max(self.history_len)
         if episode_start is not None:
             length = th.where(episode_start.bool(), th.ones_like(length), length)
-        return history, length
+        return length
+
+    @th.no_grad()
+    def _advance_runs(
+        self, history: th.Tensor | None, length: th.Tensor | None, obs: th.Tensor, episode_start: th.Tensor | None
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """The window, each position with the role GRU run that started at its observation.
+
+        Position ``p`` of the window (newest last) holds ``[obs_p, h_p]``: ``h_p`` is the GRU state
+        after running from zero over the window's observations from ``p`` to the newest. A new
+        observation advances every run by one GRU step (one batched step over ``H`` runs instead
+        of ``H`` sequential steps over one window when acting) and starts a run from zero; the
+        window's output for ``length`` steps is the run started ``length - 1`` steps ago, the
+        same number :meth:`RoleEncoder.forward` computes from the window alone.
+        """
+        assert self.role_encoder is not None
+        batch, d, hidden = obs.shape[0], self.obs_dim, self.role_hidden
+        if history is None or length is None:
+            history = obs.new_zeros(batch, self.history_len, self.n_agents, d + hidden)
+            length = th.zeros(batch, dtype=th.long, device=obs.device)
+        runs = th.cat([history[:, 1:, :, d:], obs.new_zeros(batch, 1, self.n_agents, hidden)], dim=1)
+        window = th.cat([history[:, 1:, :, :d], obs.unsqueeze(1)], dim=1)
+        history = th.cat([window, self.role_encoder.step_runs(obs, runs)], dim=-1)
+        return history, self._next_length(length, episode_start)  # runs from before an episode: never read
 
     @th.no_grad()
     def _advance_state(
@@ -243,11 +273,9 @@ class RPMATPolicy(ActorCriticPolicy):
             history = obs.new_zeros(batch, self.history_len, self.n_agents, d + 2 * hidden)
             length = th.zeros(batch, dtype=th.long, device=obs.device)
         h_prev = history[:, -1, :, d + hidden :]  # the state after the previous step
-        length = (length + 1).clamp_max(self.history_len)
         if episode_start is not None:
-            start = episode_start.bool()
-            h_prev = th.where(start.view(-1, 1, 1), th.zeros_like(h_prev), h_prev)
-            length = th.where(start, th.ones_like(length), length)
+            h_prev = th.where(episode_start.bool().view(-1, 1, 1), th.zeros_like(h_prev), h_prev)
+        length = self._next_length(length, episode_start)
         entry = th.cat([obs, h_prev, self.role_encoder.step(obs, h_prev)], dim=-1).unsqueeze(1)
         return th.cat([history[:, 1:], entry], dim=1), length
 
@@ -269,9 +297,10 @@ class RPMATPolicy(ActorCriticPolicy):
     ) -> tuple[th.Tensor | None, RoleOutput | None, th.Tensor | None]:
         """Role vectors ``g`` for RGCA, the role encoder's output and the noise to store.
 
-        ``incremental``: with the recurrent memory, read the states :meth:`advance_history` carried
-        (acting) instead of rerunning the window from its stored start state (training); both give
-        the same numbers on a window the rollout filled.
+        ``incremental`` (acting): read the GRU states :meth:`advance_history` carried (the window's
+        run, or the recurrent state) instead of rerunning the GRU over the window (training, from
+        zero or from the stored start state); both give the same numbers on a window the rollout
+        filled.
         """
         agent_obs = obs["obs"]
         if self.role_mode == "none":
@@ -295,11 +324,17 @@ class RPMATPolicy(ActorCriticPolicy):
             else:  # training: rerun the window from the state stored before its first step
                 h0 = left_align(history[..., d : d + hidden], length.clamp(1, history.shape[1]))[:, 0]
                 role = self.role_encoder(history[..., :d], length, h0)
+        elif (incremental and history is not None and length is not None
+              and history.shape[-1] == self.obs_dim + self.role_hidden):  # acting: the window's run
+            positions = (history.shape[1] - length.clamp(1, history.shape[1])).view(-1, 1, 1, 1)
+            index = positions.expand(-1, 1, *history.shape[2:3], self.role_hidden)
+            z_now = history[..., self.obs_dim :].gather(1, index).squeeze(1)  # (batch, n, hidden)
+            role = self.role_encoder.from_states(z_now, z_now, length)  # acting reads no prev_logits
         else:
             if history is None or length is None:  # only the current observation is known
                 history = agent_obs.unsqueeze(1)
                 length = th.ones(agent_obs.shape[0], dtype=th.long, device=agent_obs.device)
-            role = self.role_encoder(history, length)
+            role = self.role_encoder(history[..., : self.obs_dim], length)
         if role_noise is None and sample:
             role_noise = sample_gumbel(role.logits)
         return self.role_encoder.assign(role.logits, role_noise), role, role_noise
@@ -341,8 +376,9 @@ class RPMATPolicy(ActorCriticPolicy):
 
         :param obs: joint observation tensors
         :param history: what :meth:`advance_history` returned: the right-aligned observation
-            window ``(batch, H, n, obs_dim)``, with ``role_memory="recurrent"``
-            ``(batch, H, n, obs_dim + 2 * role_hidden)`` (observations and carried states)
+            window with the role GRU's runs ``(batch, H, n, obs_dim + role_hidden)``, with
+            ``role_memory="recurrent"`` ``(batch, H, n, obs_dim + 2 * role_hidden)`` (observations
+            and carried states)
         :param length: ``(batch,)`` episode steps inside the window
         :param deterministic: greedy order, noise-free roles, mean / argmax actions
         """

@@ -181,7 +181,7 @@ class RPMAT(PPO):
         self.policy.set_training_mode(False)
         rollout_buffer.reset()
         if self._history is not None and not self.policy.recurrent_roles:
-            rollout_buffer.set_history_prefix(self._history[:, :-1].cpu().numpy())
+            rollout_buffer.set_history_prefix(self._history[:, :-1, :, : self.policy.obs_dim].cpu().numpy())
         callback.on_rollout_start()
         groups = env_groups(env) if self.overlap_rollout else None
         with self.policy.decoder.fixed_weights():  # no update inside a rollout: fold once

@@ -209,12 +209,13 @@ def test_order_follows_the_leader_when_roles_read_the_first_step(monkeypatch):
     policy = model.policy
     flag_column = 4  # one-hot of 4 symbols, then the flag
 
-    def flag_roles(history, length):  # history (B, H, n, d), right-aligned: step 0 sits at H - length
-        first_step = history[th.arange(history.shape[0]), history.shape[1] - length]  # (B, n, d)
+    def flag_roles(obs, history, length, role_noise, sample, incremental=False):
+        # history (B, H, n, obs_dim + ...), right-aligned: step 0 sits at H - length
+        first_step = history[th.arange(history.shape[0]), history.shape[1] - length, :, : policy.obs_dim]
         logits = th.zeros(*first_step.shape[:2], policy.n_roles)
         logits[..., 0] = 20.0 * first_step[..., flag_column]
-        return RoleOutput(logits, logits, length)
+        return logits, RoleOutput(logits, logits, length), None
 
-    monkeypatch.setattr(policy.role_encoder, "forward", flag_roles)
+    monkeypatch.setattr(policy, "_role_vectors", flag_roles)
     monkeypatch.setattr(policy.scorer, "forward", lambda roles, o_hat: roles[..., 0])
     assert orders.order_follows_the_leader(model, GAME["n_agents"], 4) == 1.0

@@ -47,6 +47,15 @@ def test_one_step_per_observation_equals_the_window_gru():
         h = h_next
 
 
+def test_step_runs_is_one_gru_step_of_every_run():
+    th.manual_seed(1)
+    encoder = RoleEncoder(obs_dim=6, n_roles=3, hidden=16)
+    obs, runs = th.randn(2, 4, 6), th.randn(2, 5, 4, 16)  # (batch, n, obs), (batch, runs, n, hidden)
+    stepped = encoder.step_runs(obs, runs)
+    for r in range(5):
+        th.testing.assert_close(stepped[:, r], encoder.step(obs, runs[:, r]), atol=1e-6, rtol=0)
+
+
 def test_policy_matches_window_mode_until_the_window_slides():
     """Same weights, same observations: both memories give the same role logits for H steps."""
     window = small_model("rpmat", policy_kwargs=dict(history_len=4))

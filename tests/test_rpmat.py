@@ -163,6 +163,29 @@ def test_generated_actions_follow_the_conditionals(discrete):
         assert th.allclose(first.std(0), std, rtol=0.08)
 
 
+def test_acting_reads_the_window_run_that_training_recomputes():
+    """The window memory carries one GRU run per window position; acting reads the run of the
+    window's length, training reruns the GRU over the window: the same role logits, while the
+    window slides and across episode starts (starts at t = 0 and t = 7, window of 3)."""
+    policy = small_model("rpmat", policy_kwargs=dict(history_len=3)).policy
+    th.manual_seed(2)
+    steps = th.randn(12, 2, policy.n_agents, policy.obs_dim)  # (time, batch, n, obs_dim)
+    starts = th.zeros(12, 2, dtype=th.bool)
+    starts[0] = True
+    starts[7, 1] = True
+    history = length = None
+    raw: list[th.Tensor] = []
+    for t in range(12):
+        history, length = policy.advance_history(history, length, steps[t], starts[t])
+        raw = [*raw[-2:], steps[t]]
+        window = th.stack([th.zeros_like(steps[0])] * (3 - len(raw)) + raw, dim=1)  # right-aligned
+        obs = {"obs": steps[t]}
+        _, acted, _ = policy._role_vectors(obs, history, length, None, sample=False, incremental=True)
+        _, trained, _ = policy._role_vectors(obs, window, length, None, sample=False)
+        th.testing.assert_close(acted.logits, trained.logits, atol=1e-5, rtol=0)
+    assert length.tolist() == [3, 3]  # env 1 restarted at t = 7: 5 steps since, capped at 3
+
+
 @pytest.mark.parametrize("preset", ["rpmat", "pmat", "rpmat_fix"])
 def test_relabelling_agents_permutes_scores_and_actions(preset):
     model = small_model(preset)

@@ -112,6 +112,21 @@ class RoleEncoder(nn.Module):
         out, _ = self.gru(x, h_prev.reshape(1, batch * n_agents, -1).contiguous())
         return out.view(batch, n_agents, -1)
 
+    def step_runs(self, obs: th.Tensor, runs: th.Tensor) -> th.Tensor:
+        """One GRU step of several runs on the same observation (the window memory when acting).
+
+        :param obs: ``(batch, n, obs_dim)``; :param runs: ``(batch, R, n, hidden)`` GRU states
+        :return: ``(batch, R, n, hidden)`` the states after ``obs``
+        """
+        gru, hidden = self.gru, runs.shape[-1]
+        # nn.GRU's formula, with the input projection computed once for all runs:
+        # r, z = sigmoid(W_i x + b_i + W_h h + b_h), n = tanh(W_in x + b_in + r (W_hn h + b_hn)), h' = n + z (h - n)
+        gi = F.linear(self.input(obs), gru.weight_ih_l0, gru.bias_ih_l0).unsqueeze(1)  # (batch, 1, n, 3 hidden)
+        gh = F.linear(runs, gru.weight_hh_l0, gru.bias_hh_l0)  # (batch, R, n, 3 hidden)
+        r, z = th.sigmoid(gi[..., : 2 * hidden] + gh[..., : 2 * hidden]).chunk(2, dim=-1)
+        candidate = th.tanh(th.addcmul(gi[..., 2 * hidden :], r, gh[..., 2 * hidden :]))
+        return th.addcmul(candidate, z, runs - candidate)
+
     def from_states(self, h_now: th.Tensor, h_prev: th.Tensor, length: th.Tensor) -> RoleOutput:
         """Role logits from carried GRU states (recurrent memory), no GRU step.
 
