@@ -4,7 +4,8 @@ One call is ``RPMATPolicy.act`` on a batch of joint observations: encoder, role 
 from the GRU states ``advance_history`` carries: the run of the window, or the recurrent state),
 RGCA scores, Plackett-Luce order and the autoregressive decoder (the MAT preset has a fixed order
 and no role encoder or scorer). The role GRU's own step happens in ``advance_history``, once
-per env step; the "rollout step" lines time ``advance_history`` + ``act`` in both modes too. The two decoding modes of the same weights take turns in interleaved rounds
+per env step; the "rollout step" lines time ``advance_history`` + ``act`` in both modes too.
+The two decoding modes of the same weights take turns in interleaved rounds
 (``decode="cache"``: keys/values kept, one token per position; ``decode="recompute"``: the decoder
 rerun on the whole prefix at every position, as the official MAT does). The calls are timed as a
 rollout makes them, inside ``decoder.fixed_weights()``: the cached mode folds its weights once

@@ -9,7 +9,10 @@ last) and how many of them belong to the current episode (``length``). The windo
 that the episode's part starts at position 0 and the GRU runs from a zero state: its output at
 ``length - 1`` depends on nothing before the episode started, which is what restarts the history
 at episode boundaries. The same window can be rebuilt exactly from the rollout buffer, so
-training sees the role logits the rollout saw.
+training sees the role logits the rollout saw. When acting, the policy does not rerun the GRU
+over the window: it carries, for each window position, the run that started there
+(:meth:`RoleEncoder.step_runs` advances them all by one step per env step) and reads the run
+whose length is the window's, the same number.
 
 Recurrent memory (``RPMATPolicy(role_memory="recurrent")``, an option; the window is the
 default): the GRU's state is carried through the whole episode (reset at episode starts) and
@@ -28,7 +31,7 @@ positions of the window, for samples whose episode has at least two steps in it.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import torch as th
 import torch.nn.functional as F
@@ -121,8 +124,10 @@ class RoleEncoder(nn.Module):
         gru, hidden = self.gru, runs.shape[-1]
         # nn.GRU's formula, with the input projection computed once for all runs:
         # r, z = sigmoid(W_i x + b_i + W_h h + b_h), n = tanh(W_in x + b_in + r (W_hn h + b_hn)), h' = n + z (h - n)
-        gi = F.linear(self.input(obs), gru.weight_ih_l0, gru.bias_ih_l0).unsqueeze(1)  # (batch, 1, n, 3 hidden)
-        gh = F.linear(runs, gru.weight_hh_l0, gru.bias_hh_l0)  # (batch, R, n, 3 hidden)
+        w_ih, b_ih, w_hh, b_hh = (cast(th.Tensor, getattr(gru, name)) for name in
+                                  ("weight_ih_l0", "bias_ih_l0", "weight_hh_l0", "bias_hh_l0"))
+        gi = F.linear(self.input(obs), w_ih, b_ih).unsqueeze(1)  # (batch, 1, n, 3 hidden)
+        gh = F.linear(runs, w_hh, b_hh)  # (batch, R, n, 3 hidden)
         r, z = th.sigmoid(gi[..., : 2 * hidden] + gh[..., : 2 * hidden]).chunk(2, dim=-1)
         candidate = th.tanh(th.addcmul(gi[..., 2 * hidden :], r, gh[..., 2 * hidden :]))
         return th.addcmul(candidate, z, runs - candidate)
