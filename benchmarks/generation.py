@@ -192,9 +192,10 @@ def ops_per_position(n: int, batch: int, device: th.device) -> dict[str, float]:
     order = th.arange(n, device=device).expand(batch, -1)
     out = {}
     for mode in MODES:
-        policy.decoder.generate(o_hat, order, obs["action_mask"], mode=mode)
-        with profile() as prof:
+        with policy.decoder.fixed_weights():  # as in a rollout: the weights folded by the first call
             policy.decoder.generate(o_hat, order, obs["action_mask"], mode=mode)
+            with profile() as prof:
+                policy.decoder.generate(o_hat, order, obs["action_mask"], mode=mode)
         top = [e for e in prof.events() if e.cpu_parent is None and e.name.startswith("aten::")]
         out[mode] = len(top) / n
     return out

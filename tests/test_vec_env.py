@@ -25,11 +25,22 @@ def _fns(n: int, factory=make_toy_reach) -> list:
     return [partial(factory) for _ in range(n)]
 
 
+def _reset_all(venvs, seed: int) -> None:
+    for venv in venvs:
+        venv.seed(seed)
+        venv.reset()
+
+
+def _draw(rng: np.random.Generator, venv) -> np.ndarray:
+    """Uniform random actions for every env of ``venv``."""
+    return rng.uniform(-1, 1, size=(venv.num_envs, *venv.action_space.shape)).astype(np.float32)
+
+
 def _step_both(a, b, steps: int, seed: int = 0) -> None:
     """Step two vec envs of the same envs with the same random actions; compare everything."""
     rng = np.random.default_rng(seed)
     for _ in range(steps):
-        actions = rng.uniform(-1, 1, size=(a.num_envs, *a.action_space.shape)).astype(np.float32)
+        actions = _draw(rng, a)
         obs_a, rew_a, done_a, info_a = a.step(actions)
         obs_b, rew_b, done_b, info_b = b.step(actions)
         for key in obs_a:
@@ -81,12 +92,10 @@ def test_group_steps_give_the_same_transitions_and_check_their_use(n_workers):
     grouped = BatchedSubprocVecEnv(_fns(4), n_workers=n_workers, n_groups=2, start_method="fork")
     whole = BatchedSubprocVecEnv(_fns(4), n_workers=2, start_method="fork")
     try:
-        for venv in (grouped, whole):
-            venv.seed(1)
-            venv.reset()
+        _reset_all((grouped, whole), seed=1)
         rng = np.random.default_rng(0)
         for _ in range(7):
-            actions = rng.uniform(-1, 1, size=(4, *grouped.action_space.shape)).astype(np.float32)
+            actions = _draw(rng, grouped)
             for g in (1, 0):  # any order
                 grouped.step_group_async(g, actions[grouped.slices[g]])
             parts = [grouped.step_group_wait(g) for g in (0, 1)]  # not the order sent
@@ -112,12 +121,10 @@ def test_grouped_vec_normalize_keeps_the_statistics_of_whole_steps():
                                 **norm_kwargs)
     whole = JointVecNormalize(BatchedSubprocVecEnv(_fns(4), n_workers=2, start_method="fork"), **norm_kwargs)
     try:
-        for venv in (grouped, whole):
-            venv.seed(3)
-            venv.reset()
+        _reset_all((grouped, whole), seed=3)
         rng = np.random.default_rng(0)
         for _ in range(9):
-            actions = rng.uniform(-1, 1, size=(4, *grouped.action_space.shape)).astype(np.float32)
+            actions = _draw(rng, grouped)
             outs = []
             for g, part in enumerate(env_groups(grouped) or []):
                 grouped.step_group_async(g, actions[part])
