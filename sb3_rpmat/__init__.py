@@ -1,5 +1,6 @@
 """sb3-rpmat: the Role-Guided Prioritized Multi-Agent Transformer for Stable-Baselines3."""
 
+from sb3_rpmat.common.batched_subproc import BatchedSubprocVecEnv, batched_layout
 from sb3_rpmat.distributions import PlackettLuce
 from sb3_rpmat.mappo import IPPOPolicy, MAPPOPolicy
 from sb3_rpmat.policies import RPMATPolicy
@@ -9,6 +10,6 @@ from sb3_rpmat.rpmat import RPMAT
 __version__ = "0.1.0"
 
 __all__ = [
-    "ALGOS", "RPMAT", "AlgoSpec", "IPPOPolicy", "MAPPOPolicy", "PlackettLuce", "RPMATPolicy",
-    "__version__", "get_spec", "make_model",
+    "ALGOS", "RPMAT", "AlgoSpec", "BatchedSubprocVecEnv", "IPPOPolicy", "MAPPOPolicy", "PlackettLuce",
+    "RPMATPolicy", "__version__", "batched_layout", "get_spec", "make_model",
 ]
