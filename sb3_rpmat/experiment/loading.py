@@ -6,6 +6,7 @@ import os
 import sys
 import zipfile
 from collections.abc import Mapping
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -139,10 +140,18 @@ def evaluate(model: BaseAlgorithm, venv: VecEnv, n_episodes: int = 32, determini
                 if key in info:
                     metrics.setdefault(key, []).append(float(info[key]))
 
-    returns, lengths = evaluate_policy(model, venv, n_eval_episodes=n_episodes, deterministic=deterministic,
-                                       return_episode_rewards=True, callback=record)
+    with fixed_weights(model):
+        returns, lengths = evaluate_policy(model, venv, n_eval_episodes=n_episodes, deterministic=deterministic,
+                                           return_episode_rewards=True, callback=record)
     return {"returns": np.asarray(returns, dtype=float), "lengths": np.asarray(lengths, dtype=int),
             "metrics": {k: np.asarray(v) for k, v in metrics.items()}}
+
+
+def fixed_weights(model: BaseAlgorithm) -> AbstractContextManager[None]:
+    """The policy's promise that its weights stay fixed (evaluation): a transformer policy's cached
+    decoding then folds its weights once instead of at every step; other policies: nothing."""
+    promise = getattr(getattr(model.policy, "decoder", None), "fixed_weights", None)
+    return promise() if promise is not None else nullcontext()
 
 
 def record_video(run: LoadedRun, path: Path, max_frames: int = 1000, deterministic: bool = True,
@@ -172,7 +181,7 @@ def record_video(run: LoadedRun, path: Path, max_frames: int = 1000, determinist
     options = {"duration": 1000 / fps, "loop": 0} if suffix == ".gif" else {"fps": fps}
     obs, state, start = venv.reset(), None, np.ones(1, dtype=bool)
     frames = 0
-    with imageio.get_writer(str(path), **options) as writer:
+    with imageio.get_writer(str(path), **options) as writer, fixed_weights(run.model):
         while frames < max_frames:
             frame = venv.get_images()[0]
             if frame is None:
