@@ -51,8 +51,8 @@ class RPMAT(PPO):
     :param clip_range_rank: clip range of the rank ratio (``None``: same as ``clip_range``)
     :param normalize_values: train the value head on running-normalised targets (MAT's ValueNorm)
     :param huber_delta: Huber loss threshold for the value loss (``None``: squared error)
-    :param overlap_rollout: with a ``BatchedSubprocVecEnv`` of several workers, act for one
-        worker's envs while the others step (same transitions, less waiting)
+    :param overlap_rollout: with a ``BatchedSubprocVecEnv`` of several env groups, act for one
+        group's envs while the others step (same transitions, less waiting)
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -172,9 +172,11 @@ class RPMAT(PPO):
 
         Follows the structure of SB3's ``OnPolicyAlgorithm.collect_rollouts`` (callbacks, info
         buffer, time-limit bootstrapping), with per-agent values and the role-history window.
-        With a :class:`~sb3_rpmat.common.batched_subproc.BatchedSubprocVecEnv` of several
-        workers (``overlap_rollout``), the policy acts for one worker's envs while the others
-        step (:meth:`_collect_overlapped`).
+        With a :class:`~sb3_rpmat.common.batched_subproc.BatchedSubprocVecEnv` of several env
+        groups (``overlap_rollout``), the policy acts for one group's envs while the others
+        step (:meth:`_collect_overlapped`). The decoder folds its weights once for the rollout
+        (``OrderedDecoder.fixed_weights``): a callback that changes the policy's weights in the
+        middle of a rollout is not seen until the next one.
         """
         assert self._last_obs is not None, "No previous observation was provided"
         assert self._last_episode_starts is not None
