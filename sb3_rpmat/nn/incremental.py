@@ -2,9 +2,9 @@
 
 At rollout sizes (a few envs, n <= 32, n_embd 64) a decoding position costs the number of
 tensor operations it dispatches (a few microseconds each on a CPU), not their arithmetic. So
-once per ``generate`` call the decoder's weights are refolded into an equivalent set that needs
-fewer operations per position, and each attention layer keeps the keys and values of earlier
-positions:
+the decoder's weights are refolded into an equivalent set that needs fewer operations per
+position (once per rollout, inside :meth:`OrderedDecoder.fixed_weights`; otherwise at every
+``generate`` call), and each attention layer keeps the keys and values of earlier positions:
 
 * the attention scale ``1/sqrt(head_dim)`` goes into the query weights;
 * each head's value projection is composed with its slice of the output projection,
