@@ -226,11 +226,15 @@ class RPMATPolicy(ActorCriticPolicy):
                 return self._advance_state(history, length, obs, episode_start)
             if self.role_encoder is not None:
                 return self._advance_runs(history, length, obs, episode_start)
-        batch = obs.shape[0]  # no role encoder: a plain observation window
-        if history is None or length is None:
-            history = obs.new_zeros(batch, self.history_len, self.n_agents, self.obs_dim)
-            length = th.zeros(batch, dtype=th.long, device=obs.device)
+        if history is None or length is None:  # no role encoder: a plain observation window
+            history, length = self._empty_history(obs, self.obs_dim)
         return th.cat([history[:, 1:], obs.unsqueeze(1)], dim=1), self._next_length(length, episode_start)
+
+    def _empty_history(self, obs: th.Tensor, width: int) -> tuple[th.Tensor, th.Tensor]:
+        """A window of zeros ``(batch, H, n, width)`` with no episode step in it."""
+        batch = obs.shape[0]
+        history = obs.new_zeros(batch, self.history_len, self.n_agents, width)
+        return history, th.zeros(batch, dtype=th.long, device=obs.device)
 
     def _next_length(self, length: th.Tensor, episode_start: th.Tensor | None) -> th.Tensor:
         """Episode steps inside the window after one more step (1 where an episode starts)."""
@@ -255,8 +259,7 @@ class RPMATPolicy(ActorCriticPolicy):
         assert self.role_encoder is not None
         batch, d, hidden = obs.shape[0], self.obs_dim, self.role_hidden
         if history is None or length is None:
-            history = obs.new_zeros(batch, self.history_len, self.n_agents, d + hidden)
-            length = th.zeros(batch, dtype=th.long, device=obs.device)
+            history, length = self._empty_history(obs, d + hidden)
         runs = th.cat([history[:, 1:, :, d:], obs.new_zeros(batch, 1, self.n_agents, hidden)], dim=1)
         window = th.cat([history[:, 1:, :, :d], obs.unsqueeze(1)], dim=1)
         history = th.cat([window, self.role_encoder.step_runs(obs, runs)], dim=-1)
@@ -268,10 +271,9 @@ class RPMATPolicy(ActorCriticPolicy):
     ) -> tuple[th.Tensor, th.Tensor]:
         """One GRU step per env step; the window keeps ``[obs, state before, state after]`` per step."""
         assert self.role_encoder is not None
-        batch, d, hidden = obs.shape[0], self.obs_dim, self.role_hidden
+        d, hidden = self.obs_dim, self.role_hidden
         if history is None or length is None:
-            history = obs.new_zeros(batch, self.history_len, self.n_agents, d + 2 * hidden)
-            length = th.zeros(batch, dtype=th.long, device=obs.device)
+            history, length = self._empty_history(obs, d + 2 * hidden)
         h_prev = history[:, -1, :, d + hidden :]  # the state after the previous step
         if episode_start is not None:
             h_prev = th.where(episode_start.bool().view(-1, 1, 1), th.zeros_like(h_prev), h_prev)

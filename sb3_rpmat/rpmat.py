@@ -263,6 +263,11 @@ class RPMAT(PPO):
         starts = np.array(self._last_episode_starts, dtype=bool)
         sent: list[tuple[Any, ...] | None] = [None] * len(groups)
 
+        def land(part: slice, new_obs: dict[str, np.ndarray], dones: np.ndarray) -> None:
+            for key in obs:
+                obs[key][part] = new_obs[key]
+            starts[part] = dones
+
         def act(group: int, part: slice) -> None:
             obs_part = {key: value[part].copy() for key, value in obs.items()}
             obs_tensor = cast(TensorDict, obs_as_tensor(obs_part, self.device))
@@ -283,9 +288,7 @@ class RPMAT(PPO):
                 obs_part, actions, self._agent_rewards(rewards, dones, infos), starts_part, out.agent_values,
                 out.agent_log_probs, out.order, out.order_log_prob, out.role_noise, length, role_state, envs=part,
             )
-            for key in obs:
-                obs[key][part] = new_obs[key]
-            starts[part] = dones
+            land(part, new_obs, dones)
             self._advance_history(th.as_tensor(new_obs["obs"], device=self.device), dones, part)
             return rewards, dones, infos
 
@@ -308,9 +311,7 @@ class RPMAT(PPO):
                 for group, record in enumerate(sent):  # let the steps in flight land
                     if record is not None:
                         new_obs, _, group_dones, _ = env.step_group_wait(group)  # type: ignore[attr-defined]
-                        for key in obs:
-                            obs[key][groups[group]] = new_obs[key]
-                        starts[groups[group]] = group_dones
+                        land(groups[group], new_obs, group_dones)
                 self._last_obs, self._last_episode_starts = obs, starts  # type: ignore[assignment]
                 return False
             self._update_info_buffer(infos, dones)

@@ -123,6 +123,12 @@ def _concat(parts: Sequence[Any]) -> Any:
     return np.concatenate(parts)
 
 
+def _merge(results: Sequence[VecEnvStepReturn]) -> VecEnvStepReturn:
+    """Step results of consecutive env slices as one."""
+    obs, rewards, dones, infos = zip(*results)
+    return _concat(obs), np.concatenate(rewards), np.concatenate(dones), [i for part in infos for i in part]
+
+
 def _split(n: int, parts: int) -> list[tuple[int, int]]:
     """``[start, stop)`` of ``parts`` contiguous, near-equal pieces of ``range(n)`` (some may be empty)."""
     bounds = [p * n // parts for p in range(parts + 1)]
@@ -210,9 +216,7 @@ class BatchedSubprocVecEnv(VecEnv):
             self.step_group_async(group, actions[part])
 
     def step_wait(self) -> VecEnvStepReturn:
-        results = [self.step_group_wait(group) for group in range(self.n_groups)]
-        obs, rewards, dones, infos = zip(*results)
-        return _concat(obs), np.concatenate(rewards), np.concatenate(dones), [i for part in infos for i in part]
+        return _merge([self.step_group_wait(group) for group in range(self.n_groups)])
 
     def step_group_async(self, group: int, actions: np.ndarray) -> None:
         """Send actions to the envs of group ``group``, ``self.slices[group]`` (``actions`` for those only)."""
@@ -236,8 +240,7 @@ class BatchedSubprocVecEnv(VecEnv):
             raise RuntimeError(f"group {group} has no step in flight")
         answers = [self._answer_of(worker, group) for worker, _ in self._pieces[group]]
         self.in_flight[group] = False
-        obs, rewards, dones, infos = zip(*(_raise_for(answer) for answer in answers))
-        return _concat(obs), np.concatenate(rewards), np.concatenate(dones), [i for part in infos for i in part]
+        return _merge([_raise_for(answer) for answer in answers])
 
     def reset(self) -> VecEnvObs:
         self._idle("reset()")

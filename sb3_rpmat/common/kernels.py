@@ -1,10 +1,11 @@
-"""Kernel choice for the small tensors of acting.
+"""Kernel choices: PyTorch's own CPU kernels for small tensors, the fused Adam step.
 
 On a CPU, PyTorch routes some float operations (GELU among them) through oneDNN, whose per-call
 set-up dominates at rollout sizes: a GELU of ``(8, 1, 64)`` takes 8.5 us through oneDNN and
 1.3 us through PyTorch's own kernel on this project's 2-core machine
 (``benchmarks/generation.py`` measures the effect on ``act``). :func:`native_kernels` turns oneDNN
 off for a block of code and restores the previous setting after it; GPUs are unaffected.
+:func:`adam_kwargs` gives the policies the fused Adam kernel.
 """
 
 from __future__ import annotations

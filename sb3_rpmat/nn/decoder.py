@@ -15,9 +15,10 @@ an MLP. So the agent at position ``k`` sees the actions of its predecessors and 
 
 Speed: at rollout sizes (a few envs, n <= 32, n_embd 64) a decoding position costs the number
 of tensor operations it dispatches, not their arithmetic. The cached mode
-(:mod:`sb3_rpmat.nn.incremental`) refolds the weights once per call so that a position needs
-few operations, and everything that does not depend on the sampled actions (cross-attention
-queries, the start token's features, the log-probabilities) stays outside the per-position loop.
+(:mod:`sb3_rpmat.nn.incremental`) refolds the weights so that a position needs few operations
+(once per rollout inside :meth:`OrderedDecoder.fixed_weights`, else at every call), and
+everything that does not depend on the sampled actions (cross-attention queries, the start
+token's features, the log-probabilities) stays outside the per-position loop.
 
 Tokens have ``action_dim + 1`` entries: the action (one-hot when discrete) and a start flag.
 """

@@ -150,7 +150,6 @@ class IncrementalDecoder:
     batch size and number of agents (see :func:`incremental` for when it is reused)."""
 
     def __init__(self, decoder: OrderedDecoder, batch: int, n: int, like: th.Tensor) -> None:
-        self.key = key_of(batch, n, like)
         self.blocks = [_Block(cast("DecoderBlock", block), batch, n, like) for block in decoder.blocks]
         embed = cast(nn.Linear, decoder.token_embed[0])
         self.embed_gelu = cast(nn.GELU, decoder.token_embed[1]).approximate
@@ -158,9 +157,9 @@ class IncrementalDecoder:
         n_actions = decoder.action_dim
         # the start token [0, ..., 0, 1] picks the start flag's column
         self.start = self._embed(embed.weight[:, n_actions]).expand(batch, 1, -1).contiguous()
-        # a one-hot action picks one column of the weight: tabulate all of them
+        # an action token's start flag is 0; a one-hot action picks one column: tabulate them all
         self.table = self._embed(embed.weight[:, :n_actions].t()) if decoder.discrete else None  # (A, n_embd)
-        self.action_weight = embed.weight[:, :n_actions].contiguous()  # an action token's start flag is 0
+        self.action_weight = None if decoder.discrete else embed.weight[:, :n_actions].contiguous()
         head = cast(nn.Linear, decoder.head[0])
         self.head = (head.weight, head.bias)
         self.head_gelu = cast(nn.GELU, decoder.head[1]).approximate
@@ -175,7 +174,7 @@ class IncrementalDecoder:
     def embed_action(self, action: th.Tensor) -> th.Tensor:
         if self.table is not None:
             return F.embedding(action, self.table)
-        return self._embed(F.linear(action, self.action_weight))
+        return self._embed(F.linear(action, cast(th.Tensor, self.action_weight)))
 
     def steps(self, enc: th.Tensor) -> StepFn:
         """The step function for one ``generate`` call on ``enc`` ``(batch, n, n_embd)`` (order positions)."""
@@ -195,11 +194,6 @@ class IncrementalDecoder:
         return step
 
 
-def key_of(batch: int, n: int, like: th.Tensor) -> tuple:
-    """What the caches depend on besides the weights."""
-    return batch, n, like.dtype, like.device
-
-
 def incremental(decoder: OrderedDecoder, enc: th.Tensor) -> StepFn:
     """The step function of :meth:`OrderedDecoder.generate`'s ``mode="cache"`` on ``enc``.
 
@@ -211,10 +205,11 @@ def incremental(decoder: OrderedDecoder, enc: th.Tensor) -> StepFn:
     :param enc: ``(batch, n, n_embd)`` encoder representations in order positions
     """
     batch, n, _ = enc.shape
+    key = (batch, n, enc.dtype, enc.device)  # what the caches depend on besides the weights
     kept = decoder.kept_incremental
-    state = None if kept is None else kept.get(key_of(batch, n, enc))
+    state = None if kept is None else kept.get(key)
     if state is None:
         state = IncrementalDecoder(decoder, batch, n, enc)
         if kept is not None:
-            kept[state.key] = state
+            kept[key] = state
     return state.steps(enc)
