@@ -10,6 +10,7 @@
 from envs.joint import JointEnv
 from envs.registry import (
     DEFAULT_ENV,
+    EnvBuildError,
     MissingExtraError,
     UnknownEnvError,
     get_entry,
@@ -20,6 +21,7 @@ from envs.registry import (
 
 __all__ = [
     "DEFAULT_ENV",
+    "EnvBuildError",
     "JointEnv",
     "MissingExtraError",
     "UnknownEnvError",

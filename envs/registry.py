@@ -32,7 +32,11 @@ class UnknownEnvError(KeyError, ValueError):
 
 
 class MissingExtraError(ImportError):
-    """An environment whose optional dependencies are not installed."""
+    """An environment whose optional dependencies (a ``setup.cfg`` extra) are not installed."""
+
+
+class EnvBuildError(ImportError):
+    """A core environment (no extra needed) whose dependency failed to import: the install is broken."""
 
 
 @dataclass(frozen=True)
@@ -105,9 +109,22 @@ def get_entry(name: str) -> EnvEntry:
         raise UnknownEnvError(f"unknown environment {name!r}; registered: {', '.join(_REGISTRY)}") from None
 
 
-def _missing_extra(entry: EnvEntry, exc: ImportError) -> MissingExtraError:
-    hint = f"; install it with `pip install -e .[{entry.extra}]`" if entry.extra else ""
-    return MissingExtraError(f"environment {entry.name!r} needs an optional dependency ({exc}){hint}")
+def _missing_extra(entry: EnvEntry, exc: ImportError) -> ImportError:
+    """The error for an import that failed while building ``entry``.
+
+    Only an entry with an ``extra`` needs an optional dependency; for a core env the import
+    failing means the install itself is broken or a dependency moved, and the message says so.
+    """
+    if entry.extra:
+        return MissingExtraError(
+            f"environment {entry.name!r} needs the optional {entry.extra!r} extra ({exc}); "
+            f"install it with `pip install -e .[{entry.extra}]`"
+        )
+    return EnvBuildError(
+        f"environment {entry.name!r} could not be built: {exc}. It needs only the core dependencies, so the "
+        "install is broken or a dependency changed its API: reinstall the tested versions with `make install` "
+        "(constraints.txt) and report the versions of `pip freeze` if that does not fix it"
+    )
 
 
 def _resolve(entry: EnvEntry) -> Callable[..., Any]:
@@ -149,7 +166,8 @@ def make_env(name: str = DEFAULT_ENV, **kwargs: Any) -> JointEnv:
     :return: the :class:`~envs.joint.JointEnv`
     :raises UnknownEnvError: unknown name (lists the registered ones)
     :raises TypeError: a keyword the factory does not take (lists the accepted ones)
-    :raises MissingExtraError: the optional dependencies are missing (names the extra)
+    :raises MissingExtraError: an extra's optional dependencies are missing (names the extra)
+    :raises EnvBuildError: a core env's dependency failed to import (says what broke)
     """
     entry = get_entry(name)
     joint_kwargs = {k: kwargs.pop(k) for k in JOINT_KWARGS if k in kwargs}
@@ -190,7 +208,7 @@ for _name, _scenario, _conf, _desc in (
 ):
     register_env(_name, _MAMUJOCO, _desc, kwargs={"scenario": _scenario, "agent_conf": _conf})
 
-register_env("spread", "envs.mpe:make_spread", "MPE simple_spread_v3, 3 agents, discrete actions")
+register_env("spread", "envs.mpe:make_spread", "MPE simple spread (v4; v3 on mpe2 < 1.2), 3 agents, discrete actions")
 register_env("order_game", "envs.order_game:make_order_game", "the order game: only leader-first play scores 1")
 
 for _name, _scenario in (

@@ -19,9 +19,10 @@ Conventions of this adapter (the contract of :mod:`envs.joint`):
 - one jitted ``reset`` and one jitted ``step`` per env instance; each step is a single device
   call and a single device-to-host copy (everything is stacked over agents inside the jitted
   function and converted to NumPy once);
-- ``infos[agent]["action_mask"]``: SMAX's available actions (``uint8``, 1 = available). The
-  stop action (:attr:`SMAXParallelEnv.noop_action`, index 4) is always available, and is what
-  dead agents are given;
+- ``infos[agent]["action_mask"]``: SMAX's available actions (``int8``, the dtype Gymnasium's
+  ``sample(mask=...)`` takes; 1 = available). The stop action
+  (:attr:`SMAXParallelEnv.noop_action`, index 4) is always available, and is what dead agents
+  are given;
 - an agent that dies gets ``terminated=True`` at that step and leaves :attr:`agents`
   afterwards; when the battle is decided every remaining agent is terminated, when the step
   limit ends it they are truncated;
@@ -200,7 +201,7 @@ class SMAXParallelEnv(ParallelEnv):
     ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
         """Per-agent dicts from the stacked arrays (copied: JAX hands back read-only buffers)."""
         obs = np.array(obs, dtype=np.float32)
-        avail = np.array(avail, dtype=np.uint8)
+        avail = np.array(avail, dtype=np.int8)
         self._world_state = np.array(world_state, dtype=np.float32)
         agents = self.possible_agents if only is None else only
         observations = {a: obs[self._index[a]] for a in agents}
@@ -236,7 +237,7 @@ class _SMAXCore:
             return (
                 jnp.stack([obs[a] for a in agents]).astype(jnp.float32),  # (n, obs_dim)
                 obs["world_state"].astype(jnp.float32),  # (state_dim,)
-                jnp.stack([avail[a] for a in agents]).astype(jnp.uint8),  # (n, n_actions)
+                jnp.stack([avail[a] for a in agents]).astype(jnp.int8),  # (n, n_actions)
                 alive[:n_allies],  # (n,)
             )
 

@@ -32,6 +32,7 @@ from sb3_rpmat.common.value_norm import ValueNormalizer
 from sb3_rpmat.distributions import PlackettLuce
 from sb3_rpmat.nn.decoder import OrderedDecoder
 from sb3_rpmat.nn.encoder import MATEncoder
+from sb3_rpmat.nn.init import mat_init_
 from sb3_rpmat.nn.rgca import RGCA, ObservationScorer
 from sb3_rpmat.nn.role_encoder import RoleEncoder, RoleOutput, left_align
 
@@ -92,6 +93,9 @@ class RPMATPolicy(ActorCriticPolicy):
     :param score_scale: Plackett-Luce logits are ``score_scale * S``; 1 is the paper's Eq 10-11
     :param decode: ``"cache"`` (incremental decoding) or ``"recompute"`` (MAT-style full prefix)
     :param log_std_init: initial log-std of Gaussian actions
+    :param init: ``"mat"``: MAT's initialisation (orthogonal, gain 0.01 on output layers, ReLU gain
+        where an activation follows, zero biases; :mod:`sb3_rpmat.nn.init`); ``"torch"``:
+        PyTorch's defaults (what runs before this option used)
     """
 
     def __init__(
@@ -112,6 +116,7 @@ class RPMATPolicy(ActorCriticPolicy):
         score_scale: float = 1.0,
         decode: str = "cache",
         log_std_init: float = -1.0,
+        init: str = "mat",
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
         **_sb3_kwargs: Any,  # use_sde etc., passed by SB3's loaders; meaningless here
@@ -131,6 +136,9 @@ class RPMATPolicy(ActorCriticPolicy):
             raise ValueError(f"role_memory must be one of {ROLE_MEMORIES}, got {role_memory!r}")
         if decode not in ("cache", "recompute"):
             raise ValueError(f"decode must be 'cache' or 'recompute', got {decode!r}")
+        if init not in ("mat", "torch"):
+            raise ValueError(f"init must be 'mat' or 'torch', got {init!r}")
+        self.init = init
         self.n_embd, self.n_head, self.n_block = n_embd, n_head, n_block
         self.order_mode, self.role_mode = order, roles
         self.n_roles, self.role_hidden, self.history_len = n_roles, role_hidden, history_len
@@ -188,6 +196,8 @@ class RPMATPolicy(ActorCriticPolicy):
         self.decoder = OrderedDecoder(
             self.act_dim, self.discrete, self.n_embd, self.n_head, self.n_block, self.log_std_init
         )
+        if self.init == "mat":
+            mat_init_(self)  # orthogonal, gain 0.01 on outputs: near-zero actions, uniform orders at the start
         self.optimizer = self.optimizer_class(  # type: ignore[call-arg]
             self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
         )
@@ -202,7 +212,7 @@ class RPMATPolicy(ActorCriticPolicy):
             n_embd=self.n_embd, n_head=self.n_head, n_block=self.n_block, order=self.order_mode,
             roles=self.role_mode, n_roles=self.n_roles, role_hidden=self.role_hidden,
             history_len=self.history_len, role_memory=self.role_memory, gumbel_tau=self.gumbel_tau,
-            score_scale=self.score_scale, decode=self.decode,
+            score_scale=self.score_scale, decode=self.decode, init=self.init,
         )
         return data
 
@@ -310,12 +320,9 @@ class RPMATPolicy(ActorCriticPolicy):
         if self.role_mode == "agent_id":
             return agent_obs[..., -self.n_agents :], None, None  # the joint env's one-hot ids
         if self.role_mode == "random":
-            if role_noise is None and sample:
+            if role_noise is None:  # a random one-hot role, greedy actions included: what training saw
                 idx = th.randint(self.n_roles, agent_obs.shape[:2], device=agent_obs.device)
                 role_noise = th.nn.functional.one_hot(idx, self.n_roles).float()
-            if role_noise is None:  # deterministic: no role information at all
-                g = agent_obs.new_full((*agent_obs.shape[:2], self.n_roles), 1.0 / self.n_roles)
-                return g, None, None
             return role_noise, None, role_noise
         assert self.role_encoder is not None
         if self.recurrent_roles and history is not None and length is not None:
@@ -382,7 +389,8 @@ class RPMATPolicy(ActorCriticPolicy):
             ``role_memory="recurrent"`` ``(batch, H, n, obs_dim + 2 * role_hidden)`` (observations
             and carried states)
         :param length: ``(batch,)`` episode steps inside the window
-        :param deterministic: greedy order, noise-free roles, mean / argmax actions
+        :param deterministic: greedy order (MAT-Random keeps its random order), noise-free roles (RPMAT-Random keeps
+            its random one-hot roles), mean / argmax actions: the ablations act greedily as they were trained
         """
         with native_kernels():  # rollout-sized tensors: see sb3_rpmat.common.kernels
             return self._act(obs, history, length, deterministic)
@@ -398,8 +406,8 @@ class RPMATPolicy(ActorCriticPolicy):
         if dist is None:
             order = self._fixed_order(batch, o_hat.device)
             order_log_prob = o_hat.new_zeros(batch)
-        else:
-            order = dist.get_order(deterministic)
+        else:  # MAT-Random's order stays random when actions are greedy: that is the ablation
+            order = dist.get_order(deterministic and self.order_mode != "random")
             order_log_prob = dist.log_prob(order)
         decoded = self.decoder.generate(o_hat, order, obs["action_mask"], deterministic, self.decode)
         return ActOutput(

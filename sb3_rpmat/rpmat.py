@@ -50,6 +50,10 @@ class RPMAT(PPO):
     :param order_ent_coef: weight of the order entropy bonus
     :param clip_range_rank: clip range of the rank ratio (``None``: same as ``clip_range``)
     :param normalize_values: train the value head on running-normalised targets (MAT's ValueNorm)
+    :param value_norm_update: when the value normaliser takes in returns: ``"minibatch"`` (MAT:
+        each minibatch's returns update the statistics right before they normalise that
+        minibatch's targets, so the first update already trains on normalised returns) or
+        ``"rollout"`` (once, after all epochs: the first rollout trains on raw returns)
     :param huber_delta: Huber loss threshold for the value loss (``None``: squared error)
     :param overlap_rollout: with a ``BatchedSubprocVecEnv`` of several env groups, act for one
         group's envs while the others step (same transitions, less waiting)
@@ -84,6 +88,7 @@ class RPMAT(PPO):
         order_ent_coef: float = 0.0,
         clip_range_rank: float | None = None,
         normalize_values: bool = True,
+        value_norm_update: str = "minibatch",
         huber_delta: float | None = 10.0,
         overlap_rollout: bool = True,
         **kwargs: Any,
@@ -97,7 +102,10 @@ class RPMAT(PPO):
         self.consist_coef = consist_coef
         self.order_ent_coef = order_ent_coef
         self.clip_range_rank = clip_range_rank
+        if value_norm_update not in ("minibatch", "rollout"):
+            raise ValueError(f"value_norm_update must be 'minibatch' or 'rollout', got {value_norm_update!r}")
         self.normalize_values = normalize_values
+        self.value_norm_update = value_norm_update
         self.huber_delta = huber_delta
         self.overlap_rollout = overlap_rollout
         self._history: th.Tensor | None = None
@@ -174,7 +182,7 @@ class RPMAT(PPO):
         buffer, time-limit bootstrapping), with per-agent values and the role-history window.
         With a :class:`~sb3_rpmat.common.batched_subproc.BatchedSubprocVecEnv` of several env
         groups (``overlap_rollout``), the policy acts for one group's envs while the others
-        step (:meth:`_collect_overlapped`). The decoder folds its weights once for the rollout
+        step (:meth:`_collect_groups`). The decoder folds its weights once for the rollout
         (``OrderedDecoder.fixed_weights``): a callback that changes the policy's weights in the
         middle of a rollout is not seen until the next one.
         """
@@ -187,10 +195,7 @@ class RPMAT(PPO):
         callback.on_rollout_start()
         groups = env_groups(env) if self.overlap_rollout else None
         with self.policy.decoder.fixed_weights():  # no update inside a rollout: fold once
-            if groups is None:
-                done = self._collect_serial(env, callback, rollout_buffer, n_rollout_steps)
-            else:
-                done = self._collect_overlapped(env, callback, rollout_buffer, n_rollout_steps, groups)
+            done = self._collect_groups(env, callback, rollout_buffer, n_rollout_steps, groups)
         if not done:
             return False
         obs_tensor = cast(TensorDict, obs_as_tensor(self._last_obs, self.device))  # type: ignore[arg-type]
@@ -214,94 +219,89 @@ class RPMAT(PPO):
                 self._history[envs], self._history_length[envs], obs, starts
             )
 
-    def _collect_serial(
-        self, env: VecEnv, callback: BaseCallback, rollout_buffer: RPMATRolloutBuffer, n_rollout_steps: int
-    ) -> bool:
-        """Act for all envs, step them all, store, repeat."""
-        obs_tensor = cast(TensorDict, obs_as_tensor(self._last_obs, self.device))  # type: ignore[arg-type]
-        for _ in range(n_rollout_steps):
-            out = self.policy.act(obs_tensor, self._history, self._history_length)
-            actions = out.actions.cpu().numpy()
-            new_obs, rewards, dones, infos = env.step(self._env_actions(actions))
-            self.num_timesteps += env.num_envs
-            callback.update_locals(locals())
-            if not callback.on_step():
-                return False
-            self._update_info_buffer(infos, dones)
-            rollout_buffer.add(
-                self._last_obs,  # type: ignore[arg-type]
-                actions, self._agent_rewards(rewards, dones, infos),
-                self._last_episode_starts,  # type: ignore[arg-type]
-                out.agent_values,
-                out.agent_log_probs, out.order, out.order_log_prob, out.role_noise, self._history_length,
-                self.policy.stored_role_state(self._history),
-            )
-            self._last_obs = new_obs  # type: ignore[assignment]
-            self._last_episode_starts = dones
-            obs_tensor = cast(TensorDict, obs_as_tensor(new_obs, self.device))  # type: ignore[arg-type]
-            self._advance_history(obs_tensor["obs"], dones)
-        return True
-
-    def _collect_overlapped(
+    def _collect_groups(
         self,
         env: VecEnv,
         callback: BaseCallback,
         rollout_buffer: RPMATRolloutBuffer,
         n_rollout_steps: int,
-        groups: list[slice],
+        groups: list[slice] | None,
     ) -> bool:
-        """The rollout with each group's env step in flight while the policy acts for the next group.
+        """The rollout loop, over env groups: with one group (``groups=None``) it is SB3's loop.
 
         At every step, group by group: wait for the group's previous step (store it, advance its
-        history), act on its new observation and send the actions. Callbacks run once per step
-        of all envs, when its last group has come back (the next step's actions of the earlier
-        groups are then already sent). The same transitions are stored as by the serial loop;
-        only the random numbers are drawn per group.
+        history), then act on its new observation and send the actions. With several groups of a
+        :class:`~sb3_rpmat.common.batched_subproc.BatchedSubprocVecEnv` (``overlap_rollout``) one
+        group's envs step while the policy acts for the next group; the last group acts after the
+        step's callbacks, so with one group nothing is in flight when a callback stops the rollout.
+        Callbacks run once per step of all envs. The same transitions are stored whatever the
+        grouping; only the random numbers are drawn per group.
+
+        When a callback stops the rollout, the steps still in flight land: their observations
+        become ``_last_obs`` and enter the role history (not the buffer, which the next rollout
+        resets), so that the next ``learn(reset_num_timesteps=False)`` replays exactly.
         """
         assert isinstance(self._last_obs, dict) and self._last_episode_starts is not None
+        single = groups is None
+        parts = [slice(0, env.num_envs)] if groups is None else groups
         obs = {key: np.array(value) for key, value in self._last_obs.items()}  # current, written per group
         starts = np.array(self._last_episode_starts, dtype=bool)
-        sent: list[tuple[Any, ...] | None] = [None] * len(groups)
+        sent: list[tuple[Any, ...] | None] = [None] * len(parts)
 
-        def land(part: slice, new_obs: dict[str, np.ndarray], dones: np.ndarray) -> None:
+        def send(group: int, actions: np.ndarray) -> None:
+            if single:
+                env.step_async(actions)
+            else:
+                env.step_group_async(group, actions)  # type: ignore[attr-defined]
+
+        def wait(group: int) -> tuple[Any, np.ndarray, np.ndarray, list[dict[str, Any]]]:
+            if single:
+                return env.step_wait()  # type: ignore[return-value]
+            return env.step_group_wait(group)  # type: ignore[attr-defined, no-any-return]
+
+        def land(group: int, new_obs: dict[str, np.ndarray], dones: np.ndarray) -> None:
+            part = parts[group]
             for key in obs:
                 obs[key][part] = new_obs[key]
             starts[part] = dones
+            self._advance_history(th.as_tensor(new_obs["obs"], device=self.device), dones, None if single else part)
 
-        def act(group: int, part: slice) -> None:
+        def act(group: int) -> None:
+            part = parts[group]
             obs_part = {key: value[part].copy() for key, value in obs.items()}
             obs_tensor = cast(TensorDict, obs_as_tensor(obs_part, self.device))
             history = None if self._history is None else self._history[part]
             length = None if self._history_length is None else self._history_length[part].clone()
             out = self.policy.act(obs_tensor, history, length)
             actions = out.actions.cpu().numpy()
-            env.step_group_async(group, self._env_actions(actions))  # type: ignore[attr-defined]
+            send(group, self._env_actions(actions))
             sent[group] = (obs_part, actions, starts[part].copy(), out, length, self.policy.stored_role_state(history))
 
-        def receive(group: int, part: slice) -> tuple[np.ndarray, np.ndarray, list[dict[str, Any]]]:
-            new_obs, rewards, dones, infos = env.step_group_wait(group)  # type: ignore[attr-defined]
+        def receive(group: int) -> tuple[np.ndarray, np.ndarray, list[dict[str, Any]]]:
+            new_obs, rewards, dones, infos = wait(group)
             record = sent[group]
             assert record is not None
             obs_part, actions, starts_part, out, length, role_state = record
             sent[group] = None
             rollout_buffer.add(
                 obs_part, actions, self._agent_rewards(rewards, dones, infos), starts_part, out.agent_values,
-                out.agent_log_probs, out.order, out.order_log_prob, out.role_noise, length, role_state, envs=part,
+                out.agent_log_probs, out.order, out.order_log_prob, out.role_noise, length, role_state,
+                envs=None if single else parts[group],
             )
-            land(part, new_obs, dones)
-            self._advance_history(th.as_tensor(new_obs["obs"], device=self.device), dones, part)
+            land(group, new_obs, dones)
             return rewards, dones, infos
 
-        for step in range(n_rollout_steps + 1):
+        last = len(parts) - 1
+        for group in range(len(parts)):
+            act(group)
+        for step in range(n_rollout_steps):
             results = []
-            for group, part in enumerate(groups):
-                if step > 0:
-                    results.append(receive(group, part))
-                if step < n_rollout_steps:
-                    act(group, part)
-            if step == 0:
-                continue
-            rollout_buffer.end_step()
+            for group in range(len(parts)):
+                results.append(receive(group))
+                if group < last and step + 1 < n_rollout_steps:
+                    act(group)
+            if not single:
+                rollout_buffer.end_step()
             rewards = np.concatenate([r for r, _, _ in results])
             dones = np.concatenate([d for _, d, _ in results])
             infos = [info for _, _, part_infos in results for info in part_infos]
@@ -310,11 +310,13 @@ class RPMAT(PPO):
             if not callback.on_step():
                 for group, record in enumerate(sent):  # let the steps in flight land
                     if record is not None:
-                        new_obs, _, group_dones, _ = env.step_group_wait(group)  # type: ignore[attr-defined]
-                        land(groups[group], new_obs, group_dones)
+                        new_obs, _, group_dones, _ = wait(group)
+                        land(group, new_obs, group_dones)
                 self._last_obs, self._last_episode_starts = obs, starts  # type: ignore[assignment]
                 return False
             self._update_info_buffer(infos, dones)
+            if step + 1 < n_rollout_steps:
+                act(last)
         self._last_obs, self._last_episode_starts = obs, starts  # type: ignore[assignment]
         return True
 
@@ -328,12 +330,21 @@ class RPMAT(PPO):
         return (values - target).pow(2)
 
     def compute_losses(
-        self, batch: RPMATRolloutSamples, clip: float, clip_vf: float | None, clip_rank: float
+        self,
+        batch: RPMATRolloutSamples,
+        clip: float,
+        clip_vf: float | None,
+        clip_rank: float,
+        rollout_value_stats: tuple[th.Tensor, th.Tensor] | None = None,
     ) -> dict[str, th.Tensor]:
         """Every term of Eq 15 on one minibatch, plus diagnostics; ``"loss"`` is the total.
 
         Terms a preset does not have (no learned order: no ``rank``; no role encoder: no role
         losses) are absent from the dict.
+
+        :param rollout_value_stats: the value normaliser's ``(mean, var)`` when the rollout was
+            collected, for the ``max_value_dev`` diagnostic once minibatch updates moved them
+            (``None``: the current statistics)
         """
         policy = self.policy
         ev = policy.evaluate(batch.observations, batch.actions, batch.orders, batch.history,
@@ -378,7 +389,10 @@ class RPMAT(PPO):
             out["clip_fraction"] = (((ratio - 1).abs() > clip).float() * alive).sum() / n_alive
             out["max_action_ratio_dev"] = ((ratio - 1).abs() * alive).max()
             out["max_order_ratio_dev"] = (order_log_ratio.exp() - 1).abs().max()
-            out["max_value_dev"] = (ev.agent_values - old_values).abs().max()
+            at_rollout = old_values if rollout_value_stats is None else norm.normalize(
+                batch.old_agent_values, *rollout_value_stats
+            )
+            out["max_value_dev"] = (ev.agent_values - at_rollout).abs().max()
         return out
 
     def train(self) -> None:
@@ -400,9 +414,13 @@ class RPMAT(PPO):
         logs: dict[str, list[float]] = {}
         self.first_minibatch_deviation = {}
         continue_training = True
+        rollout_stats = policy.value_norm.stats()
+        per_minibatch = self.normalize_values and self.value_norm_update == "minibatch"
         for epoch in range(self.n_epochs):
             for batch in buffer.get(self.batch_size):
-                losses = self.compute_losses(batch, clip, clip_vf, clip_rank)
+                if per_minibatch:  # MAT: the targets' statistics first, then normalise with them
+                    policy.value_norm.update(batch.agent_returns[batch.observations["alive"] > 0.5])
+                losses = self.compute_losses(batch, clip, clip_vf, clip_rank, rollout_stats)
                 if not self.first_minibatch_deviation:
                     self.first_minibatch_deviation = {
                         "action_ratio": float(losses["max_action_ratio_dev"]),
@@ -427,7 +445,7 @@ class RPMAT(PPO):
                 break
 
         alive = buffer.observations["alive"] > 0.5
-        if self.normalize_values:
+        if self.normalize_values and self.value_norm_update == "rollout":
             policy.value_norm.update(th.as_tensor(buffer.agent_returns[alive], device=self.device))
         logs["entropy_loss"] = [-v for v in logs.pop("entropy", [])]
         for name, values in logs.items():

@@ -38,10 +38,12 @@ REQUIRED = [
 
 
 def make_or_skip(name: str, **kwargs: Any) -> JointEnv:
-    """Build a registered env, skipping when its optional extra is not installed."""
+    """Build a registered env, skipping only an extra's env whose extra is not installed (never a core env)."""
     try:
         return make_env(name, **kwargs)
     except MissingExtraError as exc:
+        if envs.get_entry(name).extra is None:
+            raise
         pytest.skip(str(exc))
 
 
@@ -197,6 +199,13 @@ def test_missing_extra_names_the_install_command() -> None:
             make_env("_test_missing")
     finally:
         del registry_mod._REGISTRY["_test_missing"]
+    envs.register_env("_test_broken_core", "envs._no_such_module:make")
+    try:  # a core env whose import fails is a broken install, not a missing extra
+        with pytest.raises(envs.EnvBuildError, match="could not be built.*make install") as info:
+            make_env("_test_broken_core")
+        assert not isinstance(info.value, MissingExtraError) and "optional" not in str(info.value)
+    finally:
+        del registry_mod._REGISTRY["_test_broken_core"]
     for name, extra in (("grf_3v1", "football"), ("smax_3m", "smax")):
         try:
             make_env(name).close()
@@ -452,3 +461,25 @@ def test_mujoco_rgb_array_headless() -> None:
     env = dict(os.environ, MUJOCO_GL="egl")
     res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0 and "ok" in res.stdout, res.stderr[-2000:]
+
+
+def test_spread_takes_the_newest_simple_spread_and_names_what_broke(monkeypatch: pytest.MonkeyPatch) -> None:
+    """mpe2 1.2 has simple_spread_v4, 1.0-1.1 only v3: either works, and neither says what broke."""
+    import sys
+    import types
+
+    from envs import mpe
+
+    real = mpe.spread_module()
+    assert real.__name__.rsplit(".", 1)[-1] in mpe.SPREAD_VERSIONS
+    fake_v3 = types.ModuleType("mpe2.simple_spread_v3")
+    fake_v3.parallel_env = real.parallel_env  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "mpe2.simple_spread_v4", None)  # as on mpe2 1.1: no v4
+    monkeypatch.setitem(sys.modules, "mpe2.simple_spread_v3", fake_v3)
+    assert mpe.spread_module() is fake_v3
+    env = make_env("spread")
+    assert env.n_agents == 3 and env.discrete
+    env.close()
+    monkeypatch.setitem(sys.modules, "mpe2.simple_spread_v3", None)  # neither: a broken core env
+    with pytest.raises(envs.EnvBuildError, match=r"mpe2 .* has none of simple_spread_v4, simple_spread_v3"):
+        make_env("spread")

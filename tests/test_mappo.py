@@ -252,13 +252,14 @@ def sample_obs(env: gym.Env, n: int = 6) -> dict[str, np.ndarray]:
 
 
 def real_env(name: str, **kwargs):
-    """A factory for a registered project env, or a skip when ``envs`` or the env's extra is missing."""
+    """A factory for a registered project env, or a skip when the env's optional extra is missing (a core
+    env that cannot be built fails the test)."""
 
     def make() -> gym.Env:
         envs = pytest.importorskip("envs")
         try:
             return envs.make_env(name, **kwargs)
-        except ImportError as exc:
+        except envs.MissingExtraError as exc:
             pytest.skip(f"{name}: {exc}")
 
     return make

@@ -39,8 +39,15 @@ class ValueNormalizer(nn.Module):
         self.var = (self.var * self.count + batch_var * n + delta.pow(2) * self.count * n / total) / total
         self.count = total
 
-    def normalize(self, x: th.Tensor) -> th.Tensor:
-        return (x - self.mean) / th.sqrt(self.var + self.epsilon)
+    def stats(self) -> tuple[th.Tensor, th.Tensor]:
+        """A copy of the current ``(mean, var)``, for :meth:`normalize` after later updates."""
+        return self.mean.clone(), self.var.clone()
+
+    def normalize(self, x: th.Tensor, mean: th.Tensor | None = None, var: th.Tensor | None = None) -> th.Tensor:
+        """``(x - mean) / std`` with the running statistics, or with given ones (see :meth:`stats`)."""
+        mean = self.mean if mean is None else mean
+        var = self.var if var is None else var
+        return (x - mean) / th.sqrt(var + self.epsilon)
 
     def denormalize(self, x: th.Tensor) -> th.Tensor:
         return x * th.sqrt(self.var + self.epsilon) + self.mean
