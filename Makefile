@@ -1,23 +1,32 @@
-# Everyday verbs. Every target sets up .venv first (torch pinned to the CPU build, then the rest).
+# Everyday verbs. Every target sets up .venv first (torch pinned to the CPU build, then the rest),
+# with the exact versions of constraints.txt, the lock the test suite last passed with.
 PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 TORCH ?= torch==2.13.0
 PYTEST_ARGS ?= -m "not slow"
+# every pip call of the install targets (the extras' scripts included) obeys the lock
+export PIP_CONSTRAINT := $(CURDIR)/constraints.txt
 
-.PHONY: install extras test test-all slow lint type check bench train clean
+.PHONY: install extras test test-all slow lint type check bench train clean lock upgrade-check
 
-$(BIN)/.installed: setup.cfg pyproject.toml
+$(BIN)/.installed: setup.cfg pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q $(TORCH)
-	$(BIN)/python -m pip install -q -e ".[test]"
+	$(BIN)/python -m pip install -q -e ".[test,sweep]"
 	touch $@
 
 install: $(BIN)/.installed
 
 extras: install  ## Google Research Football (Debian packages + cached C++ build) and SMAX (jaxmarl)
 	. $(BIN)/activate && bash scripts/install_football.sh && bash scripts/install_smax.sh
+
+lock:  ## rewrite constraints.txt from .venv (after `make extras` and a passing `make test`)
+	$(BIN)/python scripts/write_lock.py > constraints.txt.new && mv constraints.txt.new constraints.txt
+
+upgrade-check:  ## the quick suite on the newest versions setup.cfg allows (scratch venv, no lock); reports drift
+	env -u PIP_CONSTRAINT bash scripts/upgrade_check.sh
 
 test: install  ## the default suite (minutes on 2 cores)
 	$(BIN)/python -m pytest -n 2 $(PYTEST_ARGS)

@@ -72,6 +72,10 @@ class JointEnv(gymnasium.Env):
         outside the agent's own ``Discrete(n_i)`` (possible when agents have different action
         counts): ``"noop"`` sends the agent's no-op instead, ``"raise"`` raises ``ValueError``.
         Actions outside ``[0, A)`` always raise.
+    :param standardize_obs: z-score each agent's local observation by its own mean and standard
+        deviation at every step, as the official MAT's MA-MuJoCo wrapper does (MAT includes the
+        agent id in the statistics; here the real local entries only, so the padding stays 0 and
+        the id stays one-hot for RPMAT-Fix). The state is built from the raw observations.
     """
 
     def __init__(
@@ -81,6 +85,7 @@ class JointEnv(gymnasium.Env):
         check_finite: bool = True,
         noop_action: int | Sequence[int] | None = None,
         invalid_action: str = "noop",
+        standardize_obs: bool = False,
     ) -> None:
         if hasattr(par_env, "agent_iter") and hasattr(par_env, "last"):
             raise TypeError(
@@ -96,7 +101,7 @@ class JointEnv(gymnasium.Env):
         if n == 0:
             raise ValueError("JointEnv: the environment has no possible_agents.")
         self._index = {a: i for i, a in enumerate(self.agents)}
-        self._configure(team_reward, check_finite, invalid_action)
+        self._configure(team_reward, check_finite, invalid_action, standardize_obs)
 
         # ---- observations: flatten, pad, one-hot id
         self._obs_spaces: list[spaces.Space] = []
@@ -178,7 +183,9 @@ class JointEnv(gymnasium.Env):
         self._needs_reset = True
 
     # ------------------------------------------------------------------ configuration
-    def _configure(self, team_reward: str, check_finite: bool, invalid_action: str = "noop") -> None:
+    def _configure(
+        self, team_reward: str, check_finite: bool, invalid_action: str = "noop", standardize_obs: bool = False
+    ) -> None:
         if team_reward not in TEAM_REWARDS:
             raise ValueError(f"team_reward must be one of {TEAM_REWARDS}, got {team_reward!r}.")
         if invalid_action not in INVALID_ACTIONS:
@@ -186,6 +193,7 @@ class JointEnv(gymnasium.Env):
         self.team_reward = team_reward
         self.check_finite = bool(check_finite)
         self.invalid_action = invalid_action
+        self.standardize_obs = bool(standardize_obs)
 
     @property
     def noop_action(self) -> int | list[int]:
@@ -397,7 +405,18 @@ class JointEnv(gymnasium.Env):
                 )
             if not np.isfinite(state).all():
                 raise ValueError(f"JointEnv: state holds NaN/inf at episode step {self._t} (0 = reset).")
+        if self.standardize_obs:
+            obs = self._standardized(obs)
         return {"obs": obs, "state": state, "alive": self._alive.copy(), "action_mask": mask}
+
+    def _standardized(self, obs: np.ndarray) -> np.ndarray:
+        """Each live agent's real local entries z-scored by their own mean and std (MAT's MuJoCo obs)."""
+        obs = obs.copy()
+        for i, d in enumerate(self.obs_dims):
+            if self._alive[i] > 0 and d > 1:
+                x = obs[i, :d]
+                obs[i, :d] = (x - x.mean()) / max(float(x.std()), 1e-8)
+        return obs
 
     def _merge_info(self, info_d: dict[str, Any], live: Sequence[str]) -> dict[str, Any]:
         """Env-level info: the keys of the agents' infos, first live agent (in order) winning."""

@@ -21,7 +21,7 @@ from envs.joint import JointEnv
 DEFAULT_ENV = "ant8x1"
 GYM_NAMESPACE = "rpmat"
 # keywords of make_env that configure the JointEnv rather than the factory
-JOINT_KWARGS = ("team_reward", "check_finite", "noop_action", "invalid_action")
+JOINT_KWARGS = ("team_reward", "check_finite", "noop_action", "invalid_action", "standardize_obs")
 
 
 class UnknownEnvError(KeyError, ValueError):
@@ -48,6 +48,7 @@ class EnvEntry:
     :param description: one line for listings
     :param kwargs: default keyword arguments for the factory (the caller's override them)
     :param extra: the ``setup.cfg`` extra that provides the dependencies, for error messages
+    :param joint: default keyword arguments for the :class:`~envs.joint.JointEnv` (``JOINT_KWARGS``)
     """
 
     name: str
@@ -55,6 +56,7 @@ class EnvEntry:
     description: str = ""
     kwargs: Mapping[str, Any] = field(default_factory=dict)
     extra: str | None = None
+    joint: Mapping[str, Any] = field(default_factory=dict)
 
 
 _REGISTRY: dict[str, EnvEntry] = {}
@@ -68,6 +70,7 @@ def register_env(
     kwargs: Mapping[str, Any] | None = None,
     extra: str | None = None,
     overwrite: bool = False,
+    joint: Mapping[str, Any] | None = None,
 ) -> None:
     """Register an environment under ``name``.
 
@@ -78,6 +81,7 @@ def register_env(
     :param kwargs: default keyword arguments for the factory
     :param extra: name of the ``pip install -e .[extra]`` that the factory needs
     :param overwrite: replace an existing entry instead of raising ``ValueError``
+    :param joint: default :class:`~envs.joint.JointEnv` keywords (``team_reward``, ``standardize_obs``, ...)
     """
     if not isinstance(name, str) or not name:
         raise ValueError(f"register_env: name must be a non-empty string, got {name!r}.")
@@ -90,7 +94,10 @@ def register_env(
         raise TypeError(f"register_env({name!r}): factory must be callable or a 'module:function' string.")
     if name in _REGISTRY and not overwrite:
         raise ValueError(f"register_env: {name!r} is already registered (pass overwrite=True to replace it).")
-    _REGISTRY[name] = EnvEntry(name, factory, description, dict(kwargs or {}), extra)
+    bad = sorted(set(joint or {}) - set(JOINT_KWARGS))
+    if bad:
+        raise ValueError(f"register_env({name!r}): joint keywords {bad} are not among {list(JOINT_KWARGS)}")
+    _REGISTRY[name] = EnvEntry(name, factory, description, dict(kwargs or {}), extra, dict(joint or {}))
     gym_id = f"{GYM_NAMESPACE}/{name}-v0"
     if gym_id not in gymnasium.registry:
         gymnasium.register(gym_id, entry_point="envs.registry:make_env", kwargs={"name": name})
@@ -160,8 +167,9 @@ def make_env(name: str = DEFAULT_ENV, **kwargs: Any) -> JointEnv:
     """Build a registered environment as a joint Gymnasium env.
 
     :param name: a name from :func:`list_envs`
-    :param kwargs: ``team_reward``, ``check_finite``, ``noop_action`` and ``invalid_action`` go
-        to :class:`~envs.joint.JointEnv`; the rest (``render_mode`` included) to the factory,
+    :param kwargs: ``team_reward``, ``check_finite``, ``noop_action``, ``invalid_action`` and
+        ``standardize_obs`` go to :class:`~envs.joint.JointEnv` (over the entry's ``joint``
+        defaults); the rest (``render_mode`` included) to the factory,
         over the entry's defaults
     :return: the :class:`~envs.joint.JointEnv`
     :raises UnknownEnvError: unknown name (lists the registered ones)
@@ -170,7 +178,7 @@ def make_env(name: str = DEFAULT_ENV, **kwargs: Any) -> JointEnv:
     :raises EnvBuildError: a core env's dependency failed to import (says what broke)
     """
     entry = get_entry(name)
-    joint_kwargs = {k: kwargs.pop(k) for k in JOINT_KWARGS if k in kwargs}
+    joint_kwargs = {**entry.joint, **{k: kwargs.pop(k) for k in JOINT_KWARGS if k in kwargs}}
     factory = _resolve(entry)
     call_kwargs = {**entry.kwargs, **kwargs}
     _check_kwargs(name, factory, call_kwargs)
@@ -185,6 +193,7 @@ def make_env(name: str = DEFAULT_ENV, **kwargs: Any) -> JointEnv:
                 joint_kwargs.get("team_reward", env.team_reward),
                 joint_kwargs.get("check_finite", env.check_finite),
                 joint_kwargs.get("invalid_action", env.invalid_action),
+                joint_kwargs.get("standardize_obs", env.standardize_obs),
             )
             if noop is not None:
                 env.noop_action = noop
@@ -198,15 +207,19 @@ def make_env(name: str = DEFAULT_ENV, **kwargs: Any) -> JointEnv:
 
 
 # ---------------------------------------------------------------------------- built-in entries
+# MaMuJoCo as the official MAT ran it: each agent's observation z-scored by its own statistics
+# (standardize_obs), and HalfCheetah with agent_obsk 0 (own joint only; MAT's train_mujoco.sh).
+# Ant keeps agent_obsk 1 (neighbouring joints): the RPMAT paper does not say which it used.
 _MAMUJOCO = "envs.mamujoco:make_mamujoco"
-for _name, _scenario, _conf, _desc in (
-    ("ant8x1", "Ant", "8x1", "MaMuJoCo Ant, one joint per agent (8 agents, hips obs 29, ankles 32)"),
-    ("ant4x2", "Ant", "4x2", "MaMuJoCo Ant, one leg per agent (4 agents)"),
-    ("ant2x4", "Ant", "2x4", "MaMuJoCo Ant, front and back leg pairs (2 agents)"),
-    ("halfcheetah6x1", "HalfCheetah", "6x1", "MaMuJoCo HalfCheetah, one joint per agent (6 agents)"),
-    ("halfcheetah2x3", "HalfCheetah", "2x3", "MaMuJoCo HalfCheetah, back and front legs (2 agents)"),
+for _name, _scenario, _conf, _obsk, _desc in (
+    ("ant8x1", "Ant", "8x1", 1, "MaMuJoCo Ant, one joint per agent (8 agents, hips obs 29, ankles 32)"),
+    ("ant4x2", "Ant", "4x2", 1, "MaMuJoCo Ant, one leg per agent (4 agents)"),
+    ("ant2x4", "Ant", "2x4", 1, "MaMuJoCo Ant, front and back leg pairs (2 agents)"),
+    ("halfcheetah6x1", "HalfCheetah", "6x1", 0, "MaMuJoCo HalfCheetah, one joint per agent (6 agents, agent_obsk 0)"),
+    ("halfcheetah2x3", "HalfCheetah", "2x3", 0, "MaMuJoCo HalfCheetah, back and front legs (2 agents, agent_obsk 0)"),
 ):
-    register_env(_name, _MAMUJOCO, _desc, kwargs={"scenario": _scenario, "agent_conf": _conf})
+    register_env(_name, _MAMUJOCO, _desc, kwargs={"scenario": _scenario, "agent_conf": _conf, "agent_obsk": _obsk},
+                 joint={"standardize_obs": True})
 
 register_env("spread", "envs.mpe:make_spread", "MPE simple spread (v4; v3 on mpe2 < 1.2), 3 agents, discrete actions")
 register_env("order_game", "envs.order_game:make_order_game", "the order game: only leader-first play scores 1")

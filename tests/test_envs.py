@@ -247,7 +247,7 @@ def test_gymnasium_id() -> None:
 def test_ant8x1_padding_ids_and_raw_equality() -> None:
     from envs.mamujoco import make_mamujoco
 
-    env = make_env("ant8x1")
+    env = make_env("ant8x1", standardize_obs=False)  # raw observations (MAT's z-scoring: tested below)
     raw = make_mamujoco("Ant", "8x1", fast=False)  # gymnasium-robotics' own env
     assert env.n_agents == 8 and env.obs_dims == [29, 32] * 4 and env.act_dims == [1] * 8
     assert env.observation_space["obs"].shape == (8, 32 + 8)
@@ -292,8 +292,8 @@ def test_fast_mamujoco_matches_upstream(name: str, kwargs: dict) -> None:
     from envs.mamujoco import make_mamujoco
 
     entry = envs.get_entry(name)
-    fast = make_mamujoco(**entry.kwargs, **kwargs)
-    slow = make_mamujoco(**entry.kwargs, **kwargs, fast=False)
+    fast = make_mamujoco(**{**entry.kwargs, **kwargs})
+    slow = make_mamujoco(**{**entry.kwargs, **kwargs}, fast=False)
     assert fast._obs_index is None if kwargs.get("contact_force_range") else fast._obs_index is not None
     o_fast, _ = fast.reset(seed=3)
     o_slow, _ = slow.reset(seed=3)
@@ -483,3 +483,24 @@ def test_spread_takes_the_newest_simple_spread_and_names_what_broke(monkeypatch:
     monkeypatch.setitem(sys.modules, "mpe2.simple_spread_v3", None)  # neither: a broken core env
     with pytest.raises(envs.EnvBuildError, match=r"mpe2 .* has none of simple_spread_v4, simple_spread_v3"):
         make_env("spread")
+
+
+def test_mamujoco_observations_are_standardized_per_agent_as_mat_does() -> None:
+    """MaMuJoCo entries z-score each agent's real local entries; ids stay one-hot, padding 0, state raw."""
+    env = make_env("ant8x1")
+    raw = make_env("ant8x1", standardize_obs=False)
+    obs, _ = env.reset(seed=3)
+    raw_obs, _ = raw.reset(seed=3)
+    assert env.standardize_obs and not raw.standardize_obs
+    for i, d in enumerate(env.obs_dims):
+        x, r = obs["obs"][i, :d], raw_obs["obs"][i, :d]
+        np.testing.assert_allclose([x.mean(), x.std()], [0.0, 1.0], atol=1e-5)
+        np.testing.assert_allclose(x, (r - r.mean()) / r.std(), rtol=1e-5, atol=1e-5)
+        assert np.all(obs["obs"][i, d : env.max_local] == 0.0)
+    np.testing.assert_array_equal(obs["obs"][:, env.max_local :], np.eye(env.n_agents, dtype=np.float32))
+    np.testing.assert_array_equal(obs["state"], raw_obs["state"])
+    assert make_env("halfcheetah6x1").obs_dims == [7] * 6  # agent_obsk 0: own joint only, as MAT ran it
+    env.close()
+    raw.close()
+    with pytest.raises(ValueError, match="joint keywords"):
+        envs.register_env("_bad_joint", "envs.order_game:make_order_game", joint={"standardise": True})

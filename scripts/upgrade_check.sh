@@ -1,0 +1,44 @@
+#!/usr/bin/env bash
+# Does a fresh install of the newest versions setup.cfg allows still pass the quick suite?
+#
+# Builds a scratch venv WITHOUT constraints.txt (torch stays pinned to the CPU build: an
+# unpinned torch is a multi-GB CUDA download), installs the package with its test and sweep
+# extras, prints every package whose version differs from the lock, then runs the quick suite.
+# Exit status: the suite's. It never touches .venv or constraints.txt; CI runs it without
+# letting it fail the build (make upgrade-check), so drift is reported before it breaks a clone.
+#
+# Usage:  bash scripts/upgrade_check.sh            (venv in ${UPGRADE_VENV:-.venv-upgrade})
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV=${UPGRADE_VENV:-.venv-upgrade}
+PY=${PY:-python3}
+TORCH=${TORCH:-torch==2.13.0}
+PYTEST_ARGS=${PYTEST_ARGS:--m "not slow"}
+
+rm -rf "$VENV"
+"$PY" -m venv "$VENV"
+"$VENV/bin/python" -m pip install -q --upgrade pip
+"$VENV/bin/python" -m pip install -q "$TORCH"
+"$VENV/bin/python" -m pip install -q --upgrade --upgrade-strategy eager -e ".[test,sweep]"
+
+echo "== versions that differ from constraints.txt (lock -> newest allowed) =="
+"$VENV/bin/python" - <<'PYEOF'
+import importlib.metadata as md
+import re
+
+lock = {}
+for line in open("constraints.txt"):
+    line = line.split("#", 1)[0].strip()
+    if "==" in line:
+        name, version = line.split("==", 1)
+        lock[re.sub(r"[-_.]+", "-", name).lower()] = version.strip()
+drift = []
+for dist in md.distributions():
+    name = re.sub(r"[-_.]+", "-", dist.metadata["Name"]).lower()
+    if name in lock and lock[name] != dist.version.split("+")[0]:
+        drift.append(f"  {name}: {lock[name]} -> {dist.version}")
+print("\n".join(sorted(drift)) if drift else "  none")
+PYEOF
+
+echo "== quick suite on the newest versions =="
+eval "\"$VENV/bin/python\" -m pytest -n 2 -q $PYTEST_ARGS"
