@@ -49,6 +49,7 @@ bench: install  ## speed benchmarks (~4 min): print tables, write benchmarks/res
 	$(BIN)/python benchmarks/env_throughput.py
 	$(BIN)/python benchmarks/generation.py $(BENCH_ARGS)
 	$(BIN)/python benchmarks/training.py $(BENCH_ARGS)
+	$(BIN)/python benchmarks/minibatch.py $(BENCH_ARGS)
 	$(BIN)/python benchmarks/rollout.py $(BENCH_ARGS)
 	$(BIN)/python benchmarks/memory.py $(BENCH_ARGS)
 

@@ -30,6 +30,10 @@ _LOAD_AT_START = list(os.getloadavg())
 
 #: the table every benchmark prints; extra columns go after these
 COLUMNS = ("algorithm", "n_agents", "batch", "ms/call", "env-steps/s", "ratio")
+#: ``--clock`` of the scripts that take it: wall time, or the calling thread's CPU time, which other
+#: users' load hardly moves (valid with one torch thread and no worker processes: all the work
+#: is then in the calling thread)
+CLOCKS: dict[str, Callable[[], float]] = {"wall": time.perf_counter, "cpu": time.thread_time}
 
 
 def parser(description: str) -> argparse.ArgumentParser:
@@ -99,12 +103,16 @@ def machine() -> dict[str, Any]:
 
 
 def interleaved(
-    variants: dict[str, Callable[[], Any]], rounds: int, calls: int = 1, warmup: int = 2
+    variants: dict[str, Callable[[], Any]],
+    rounds: int,
+    calls: int = 1,
+    warmup: int = 2,
+    clock: Callable[[], float] = time.perf_counter,
 ) -> dict[str, np.ndarray]:
     """Seconds per call of each variant, one sample per round.
 
     Each round runs every variant ``calls`` times back to back; the order of the variants
-    rotates from round to round.
+    rotates from round to round. ``clock``: wall time, or one of :data:`CLOCKS`.
 
     :return: ``name -> (rounds,)`` seconds per call
     """
@@ -117,10 +125,10 @@ def interleaved(
         shift = r % len(names)
         for name in names[shift:] + names[:shift]:
             fn = variants[name]
-            start = time.perf_counter()
+            start = clock()
             for _ in range(calls):
                 fn()
-            times[name][r] = (time.perf_counter() - start) / calls
+            times[name][r] = (clock() - start) / calls
     return times
 
 

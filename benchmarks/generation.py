@@ -6,8 +6,9 @@ RGCA scores, Plackett-Luce order and the autoregressive decoder (the MAT preset 
 and no role encoder or scorer). The role GRU's own step happens in ``advance_history``, once
 per env step; the "rollout step" lines time ``advance_history`` + ``act`` in both modes too.
 The two decoding modes of the same weights take turns in interleaved rounds
-(``decode="cache"``: keys/values kept, one token per position; ``decode="recompute"``: the decoder
-rerun on the whole prefix at every position, as the official MAT does). The calls are timed as a
+(``cache``: the library's decoding, keys/values kept, one token per position; ``recompute``: the
+decoder rerun on the whole prefix at every position, as the official MAT does, from
+``benchmarks/recompute.py``). The calls are timed as a
 rollout makes them, inside ``decoder.fixed_weights()``: the cached mode folds its weights once
 (the split reports that one-off cost as ``fold``; outside a rollout every call pays it).
 Sizes are ant8x1's (obs 40, act 1, n_embd 64, 1 block, 1 head);
@@ -23,16 +24,17 @@ n = 8 and <= 0.35 at n = 32 (RPMAT, batch 8); cache time at n = 32 <= 5x the tim
 from __future__ import annotations
 
 import argparse
+import contextlib
 from typing import Any
 
 import numpy as np
 import torch as th
 from common import check, interleaved, median_ratio, parser, print_table, setup, synchronize, write_json
 from gymnasium import spaces
+from recompute import generate_recomputed, recomputing
 
 from sb3_rpmat.common.kernels import native_kernels
 from sb3_rpmat.distributions import PlackettLuce
-from sb3_rpmat.nn.incremental import IncrementalDecoder
 from sb3_rpmat.policies import RPMATPolicy
 from sb3_rpmat.presets import get_spec
 
@@ -64,7 +66,7 @@ def observations(n: int, batch: int, device: th.device, seed: int = 0) -> dict[s
 
 
 def build(algo: str, n: int, device: th.device, seed: int = 0) -> RPMATPolicy:
-    """The preset's policy; both decoding modes share these weights (``policy.decode`` switches)."""
+    """The preset's policy; both decoding modes share these weights (:func:`decoding` switches)."""
     obs_space, act_space = joint_spaces(n)
     th.manual_seed(seed)
     policy = RPMATPolicy(obs_space, act_space, lambda _: 1e-4, **get_spec(algo).policy_kwargs)
@@ -83,10 +85,22 @@ def full_history(policy: RPMATPolicy, obs: dict[str, th.Tensor]) -> tuple[th.Ten
     return history, length
 
 
+def decoding(policy: RPMATPolicy, mode: str) -> contextlib.AbstractContextManager:
+    """Context in which the policy's ``act`` decodes with the cache (the library) or MAT-style."""
+    return recomputing(policy.decoder) if mode == "recompute" else contextlib.nullcontext()
+
+
+def generate(policy: RPMATPolicy, mode: str, o_hat: th.Tensor, order: th.Tensor, mask: th.Tensor):
+    """The decoder's ``generate`` alone, in one of the two modes."""
+    if mode == "recompute":
+        return generate_recomputed(policy.decoder, o_hat, order, mask)
+    return policy.decoder.generate(o_hat, order, mask)
+
+
 def act_fn(policy: RPMATPolicy, mode: str, obs, history, length, device: th.device):
     def run() -> None:
-        policy.decode = mode
-        policy.act(obs, history, length)
+        with decoding(policy, mode):
+            policy.act(obs, history, length)
         synchronize(device)
 
     return run
@@ -97,9 +111,9 @@ def step_fn(policy: RPMATPolicy, mode: str, obs, history, length, device: th.dev
     starts = th.zeros(obs["obs"].shape[0], dtype=th.bool, device=obs["obs"].device)
 
     def run() -> None:
-        policy.decode = mode
-        hist, lens = policy.advance_history(history, length, obs["obs"], starts)
-        policy.act(obs, hist, lens)
+        with decoding(policy, mode):
+            hist, lens = policy.advance_history(history, length, obs["obs"], starts)
+            policy.act(obs, hist, lens)
         synchronize(device)
 
     return run
@@ -109,9 +123,9 @@ def agreement(policy: RPMATPolicy, obs, history, length) -> float:
     """Largest difference between the two modes' log-probs (same seed: same order and noise)."""
     outs = []
     for mode in MODES:
-        policy.decode = mode
         th.manual_seed(123)
-        outs.append(policy.act(obs, history, length))
+        with decoding(policy, mode):
+            outs.append(policy.act(obs, history, length))
     return max(float((outs[0].agent_log_probs - outs[1].agent_log_probs).abs().max()),
                float((outs[0].actions - outs[1].actions).abs().max()))
 
@@ -135,10 +149,10 @@ def parts(policy: RPMATPolicy, obs, history, length, device: th.device, rounds: 
         variants = {
             "encoder": sync(lambda: policy.encoder(obs["obs"])),
             "roles+scores": sync(lambda: policy._encode(obs, history, length, None, True, incremental=True)),
-            "decoder cache": sync(lambda: policy.decoder.generate(o_hat, order, mask, mode="cache")),
-            "decoder recompute": sync(lambda: policy.decoder.generate(o_hat, order, mask, mode="recompute")),
+            "decoder cache": sync(lambda: generate(policy, "cache", o_hat, order, mask)),
+            "decoder recompute": sync(lambda: generate(policy, "recompute", o_hat, order, mask)),
             "act cache": act_fn(policy, "cache", obs, history, length, device),
-            "fold": sync(lambda: IncrementalDecoder(policy.decoder, o_hat.shape[0], o_hat.shape[1], o_hat)),
+            "fold": sync(lambda: policy.decoder.incremental(o_hat.shape[0], o_hat.shape[1], o_hat)),
         }
         with policy.decoder.fixed_weights():
             times = interleaved(variants, rounds, calls=2)
@@ -193,9 +207,9 @@ def ops_per_position(n: int, batch: int, device: th.device) -> dict[str, float]:
     out = {}
     for mode in MODES:
         with policy.decoder.fixed_weights():  # as in a rollout: the weights folded by the first call
-            policy.decoder.generate(o_hat, order, obs["action_mask"], mode=mode)
+            generate(policy, mode, o_hat, order, obs["action_mask"])
             with profile() as prof:
-                policy.decoder.generate(o_hat, order, obs["action_mask"], mode=mode)
+                generate(policy, mode, o_hat, order, obs["action_mask"])
         top = [e for e in prof.events() if e.cpu_parent is None and e.name.startswith("aten::")]
         out[mode] = len(top) / n
     return out
@@ -239,7 +253,6 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
                 "ratio": median_ratio(times[mode], times["recompute"]),
                 "official MAT ms": OFFICIAL_MAT_MS.get((n, batch)) if (algo, mode) == ("mat", "recompute") else None,
             })
-        policy.decode = "cache"
     # scaling in n: cache-mode time at the largest n over the time at the smallest, per algorithm/batch
     n_lo, n_hi = min(args.agents), max(args.agents)
     for row in rows:

@@ -65,9 +65,12 @@ def build(algo: str, args: argparse.Namespace, device: th.device):
     return model, split
 
 
-def minibatch_update(model) -> dict[str, Callable[[], None]]:
-    """Callables timing one minibatch of ``model``'s update on its last rollout."""
-    batch = next(model.rollout_buffer.get(model.batch_size))
+def minibatch_update(model, batch_size: int | None = None) -> dict[str, Callable[[], None]]:
+    """Callables timing one minibatch of ``model``'s update on its last rollout.
+
+    :param batch_size: samples (joint env steps) in the minibatch; ``None``: the model's ``batch_size``
+    """
+    batch = next(model.rollout_buffer.get(batch_size or model.batch_size))
     policy = model.policy
     policy.set_training_mode(True)
     if hasattr(model, "compute_losses"):  # RPMAT

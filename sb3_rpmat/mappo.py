@@ -77,6 +77,8 @@ class MAPPOPolicy(ActorCriticPolicy):
     :param ortho_init: orthogonal initialisation (gains sqrt(2) for hidden layers, 0.01 for the
         action head, 1 for the value head), as SB3's ``ActorCriticPolicy``
     :param log_std_init: initial log standard deviation of the Gaussian (continuous actions)
+    :param std_bound: bound the Gaussian's std in ``(0, std_bound)`` through a sigmoid (MAT and
+        HARL: 0.5); ``None`` (default): a free log-std
     :param critic: ``"central"`` (MAPPO: critic on ``state``) or ``"local"`` (IPPO: critic on each
         agent's ``obs``, team value = mean over alive agents)
     :param use_sde: must be False (gSDE is not supported); PPO always passes it
@@ -94,6 +96,7 @@ class MAPPOPolicy(ActorCriticPolicy):
         activation_fn: type[nn.Module] = nn.Tanh,
         ortho_init: bool = True,
         log_std_init: float = 0.0,
+        std_bound: float | None = None,
         critic: str = "central",
         use_sde: bool = False,
         normalize_images: bool = True,
@@ -117,6 +120,7 @@ class MAPPOPolicy(ActorCriticPolicy):
             if unknown:
                 raise ValueError(f"net_arch dict accepts the keys 'pi' and 'vf'; got {sorted(unknown)}.")
         self.critic = critic
+        self.std_bound = std_bound
         self.state_dim = int(observation_space["state"].shape[0])  # type: ignore[index]
         super().__init__(
             observation_space,
@@ -140,6 +144,7 @@ class MAPPOPolicy(ActorCriticPolicy):
             activation_fn=self.activation_fn,
             ortho_init=self.ortho_init,
             log_std_init=self.log_std_init,
+            std_bound=self.std_bound,
             critic=self.critic,
             lr_schedule=self._dummy_schedule,
             optimizer_class=self.optimizer_class,
@@ -154,7 +159,9 @@ class MAPPOPolicy(ActorCriticPolicy):
         vf_arch = list(arch.get("vf", [64, 64]) if isinstance(arch, dict) else arch)
 
         self.actor, pi_dim = _mlp(self.obs_dim, pi_arch, self.activation_fn)
-        self.action_head = AgentActionHead(pi_dim, self.action_dim, self.discrete, self.log_std_init)
+        self.action_head = AgentActionHead(
+            pi_dim, self.action_dim, self.discrete, self.log_std_init, self.std_bound
+        )
         critic_in = self.obs_dim if self.critic == "local" else self.state_dim
         self.value_mlp, vf_dim = _mlp(critic_in, vf_arch, self.activation_fn)
         self.value_net = nn.Linear(vf_dim, 1)
@@ -174,7 +181,7 @@ class MAPPOPolicy(ActorCriticPolicy):
         )
 
     @property
-    def log_std(self) -> nn.Parameter:  # type: ignore[override]
+    def log_std(self) -> th.Tensor:  # type: ignore[override]
         """The Gaussian's learned log-std ``(act_dim,)``, shared by agents (PPO logs ``train/std``)."""
         if self.discrete:
             raise AttributeError("a discrete MAPPOPolicy has no log_std")

@@ -91,11 +91,18 @@ class RPMATPolicy(ActorCriticPolicy):
         ``history_len`` steps (see :mod:`sb3_rpmat.nn.role_encoder`)
     :param gumbel_tau: Gumbel-Softmax temperature (Eq 5)
     :param score_scale: Plackett-Luce logits are ``score_scale * S``; 1 is the paper's Eq 10-11
-    :param decode: ``"cache"`` (incremental decoding) or ``"recompute"`` (MAT-style full prefix)
+    :param decode: accepted for old checkpoints (``"cache"`` or ``"recompute"``); both decode with the
+        key/value cache, whose numbers equal MAT's full-prefix recompute (``benchmarks/recompute.py``)
     :param log_std_init: initial log-std of Gaussian actions
+    :param std_bound: ``None``: a free log-std; a number ``b``: std ``= b * sigmoid(p)``, in ``(0, b)``,
+        as MAT (``b = 0.5``; MAT's start ``0.5 * sigmoid(1) = 0.37`` is ``log_std_init = -1``)
     :param init: ``"mat"``: MAT's initialisation (orthogonal, gain 0.01 on output layers, ReLU gain
-        where an activation follows, zero biases; :mod:`sb3_rpmat.nn.init`); ``"torch"``:
-        PyTorch's defaults (what runs before this option used)
+        where an activation follows, zero biases; :mod:`sb3_rpmat.nn.init`) for the modules MAT
+        has, the encoder and the decoder, while RPMAT's own (role encoder, RGCA / PMAT scorer)
+        keep PyTorch's defaults; ``"mat_all"``: MAT's initialisation everywhere (RGCA's query,
+        value and output gains of 0.01 then cut the roles out of the scores at the start: the
+        order game's ``reveal="first"`` runs stayed at the memoryless value); ``"torch"``:
+        PyTorch's defaults everywhere (what runs before this option used)
     """
 
     def __init__(
@@ -116,6 +123,7 @@ class RPMATPolicy(ActorCriticPolicy):
         score_scale: float = 1.0,
         decode: str = "cache",
         log_std_init: float = -1.0,
+        std_bound: float | None = None,
         init: str = "mat",
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
@@ -136,9 +144,10 @@ class RPMATPolicy(ActorCriticPolicy):
             raise ValueError(f"role_memory must be one of {ROLE_MEMORIES}, got {role_memory!r}")
         if decode not in ("cache", "recompute"):
             raise ValueError(f"decode must be 'cache' or 'recompute', got {decode!r}")
-        if init not in ("mat", "torch"):
-            raise ValueError(f"init must be 'mat' or 'torch', got {init!r}")
+        if init not in ("mat", "mat_all", "torch"):
+            raise ValueError(f"init must be 'mat', 'mat_all' or 'torch', got {init!r}")
         self.init = init
+        self.std_bound = std_bound
         self.n_embd, self.n_head, self.n_block = n_embd, n_head, n_block
         self.order_mode, self.role_mode = order, roles
         self.n_roles, self.role_hidden, self.history_len = n_roles, role_hidden, history_len
@@ -194,10 +203,13 @@ class RPMATPolicy(ActorCriticPolicy):
             role_dim = self.n_agents if self.role_mode == "agent_id" else self.n_roles
             self.scorer = ObservationScorer(self.n_embd) if self.role_mode == "none" else RGCA(role_dim, self.n_embd)
         self.decoder = OrderedDecoder(
-            self.act_dim, self.discrete, self.n_embd, self.n_head, self.n_block, self.log_std_init
+            self.act_dim, self.discrete, self.n_embd, self.n_head, self.n_block, self.log_std_init, self.std_bound
         )
-        if self.init == "mat":
-            mat_init_(self)  # orthogonal, gain 0.01 on outputs: near-zero actions, uniform orders at the start
+        if self.init == "mat":  # MAT's modules as MAT: near-zero actions at the start
+            mat_init_(self.encoder)
+            mat_init_(self.decoder)
+        elif self.init == "mat_all":
+            mat_init_(self)
         self.optimizer = self.optimizer_class(  # type: ignore[call-arg]
             self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
         )
@@ -212,7 +224,7 @@ class RPMATPolicy(ActorCriticPolicy):
             n_embd=self.n_embd, n_head=self.n_head, n_block=self.n_block, order=self.order_mode,
             roles=self.role_mode, n_roles=self.n_roles, role_hidden=self.role_hidden,
             history_len=self.history_len, role_memory=self.role_memory, gumbel_tau=self.gumbel_tau,
-            score_scale=self.score_scale, decode=self.decode, init=self.init,
+            score_scale=self.score_scale, decode=self.decode, init=self.init, std_bound=self.std_bound,
         )
         return data
 
@@ -409,7 +421,7 @@ class RPMATPolicy(ActorCriticPolicy):
         else:  # MAT-Random's order stays random when actions are greedy: that is the ablation
             order = dist.get_order(deterministic and self.order_mode != "random")
             order_log_prob = dist.log_prob(order)
-        decoded = self.decoder.generate(o_hat, order, obs["action_mask"], deterministic, self.decode)
+        decoded = self.decoder.generate(o_hat, order, obs["action_mask"], deterministic)
         return ActOutput(
             decoded.actions, decoded.log_prob, self.value_norm.denormalize(values), order,
             order_log_prob, role_noise, scores, g,

@@ -103,3 +103,23 @@ def test_greedy_rpmat_random_roles_are_random_one_hot() -> None:
     assert th.all((roles == 0) | (roles == 1)) and th.all(roles.sum(-1) == 1)
     counts = roles.reshape(-1, roles.shape[-1]).sum(0).numpy()
     assert stats.chisquare(counts).pvalue > 1e-3, counts
+
+
+@pytest.mark.parametrize("algo", ["mat", "mappo"])
+def test_bounded_std_starts_as_mat_and_never_exceeds_the_bound(algo: str) -> None:
+    """std_bound=0.5: std = 0.5 sigmoid(p) starts at exp(log_std_init) and stays below 0.5 however hard it is pushed."""
+    from conftest import make_toy_reach
+
+    model = make_model(algo, DummyVecEnv([make_toy_reach]), seed=0,
+                       policy_kwargs=dict(std_bound=0.5, log_std_init=-1.0))
+    head = model.policy.decoder.action_head if algo == "mat" else model.policy.action_head
+    assert "std_logit" in dict(head.named_parameters()) and "log_std" not in dict(head.named_parameters())
+    th.testing.assert_close(head.log_std.exp(), th.full_like(head.log_std, math.exp(-1.0)))
+    opt = th.optim.SGD([head.std_logit], lr=100.0)
+    for _ in range(50):  # maximise the std
+        opt.zero_grad()
+        (-head.log_std.sum()).backward()
+        opt.step()
+    assert float(head.log_std.exp().max()) <= 0.5
+    with pytest.raises(ValueError, match="std_bound"):
+        make_model(algo, DummyVecEnv([make_toy_reach]), policy_kwargs=dict(std_bound=0.3, log_std_init=-1.0))

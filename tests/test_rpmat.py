@@ -3,10 +3,15 @@ gradient paths, save/load, determinism and per-agent GAE."""
 
 from __future__ import annotations
 
+import sys
+from functools import partial
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch as th
 from conftest import TEST_ENVS, TRANSFORMER_PRESETS, make_order_game
+from dying_env import StepRecorder, collect_rollout, make_dying_team
 from stable_baselines3 import PPO
 from stable_baselines3.common.utils import obs_as_tensor
 from stable_baselines3.common.vec_env import DummyVecEnv
@@ -14,6 +19,9 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from sb3_rpmat import RPMAT, make_model
 from sb3_rpmat.nn.decoder import OrderedDecoder, from_order, to_order
 from sb3_rpmat.nn.role_encoder import RoleEncoder
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from benchmarks.recompute import generate_recomputed  # noqa: E402  (MAT-style decoding, the reference)
 
 SMALL = dict(n_steps=16, batch_size=32, n_epochs=2, learning_rate=1e-3)
 SMALL_POLICY = dict(n_embd=32, history_len=4)
@@ -81,9 +89,9 @@ def test_kv_cache_equals_full_recompute(discrete, n_head, n_block):
     decoder = OrderedDecoder(3, discrete, n_embd=32, n_head=n_head, n_block=n_block)
     o_hat, order, mask = _decoder_inputs(discrete)
     th.manual_seed(7)
-    cached = decoder.generate(o_hat, order, mask, mode="cache")
+    cached = decoder.generate(o_hat, order, mask)
     th.manual_seed(7)
-    full = decoder.generate(o_hat, order, mask, mode="recompute")
+    full = generate_recomputed(decoder, o_hat, order, mask)
     assert th.allclose(cached.actions.float(), full.actions.float(), atol=1e-5)
     assert th.allclose(cached.log_prob, full.log_prob, atol=1e-5)
     # and both equal the teacher-forced pass used in training
@@ -102,7 +110,8 @@ def test_kv_cache_follows_weight_updates(discrete):
     o_hat, order, mask = _decoder_inputs(discrete)
 
     def greedy(mode: str = "cache", rows: int = 4) -> th.Tensor:  # actions and log-probs, flat
-        out = decoder.generate(o_hat[:rows], order[:rows], mask[:rows], deterministic=True, mode=mode)
+        generate = decoder.generate if mode == "cache" else partial(generate_recomputed, decoder)
+        out = generate(o_hat[:rows], order[:rows], mask[:rows], deterministic=True)
         return th.cat([out.actions.float().flatten(1), out.log_prob], dim=1)
 
     first = decoder.generate(o_hat, order, mask, deterministic=True)
@@ -310,25 +319,53 @@ def test_same_seed_same_training():
 
 
 def test_per_agent_gae_matches_hand_written_loop():
-    model = small_model("rpmat", n_epochs=1, gamma=0.9, gae_lambda=0.8)
-    model.learn(32)
-    buf = model.rollout_buffer
-    # the buffer is flattened by get(); rebuild (T, E, n) views
-    T, E = buf.buffer_size, buf.n_envs
-    unflat = lambda x: x.reshape(E, T, *x.shape[1:]).swapaxes(0, 1)  # noqa: E731
-    values = unflat(buf.agent_values)
-    returns = unflat(buf.agent_returns)
-    advantages = returns - values
-    starts = buf.episode_starts
-    rewards = buf.agent_rewards
-    # the last step bootstraps from the rollout's final observation; check the T-1 steps before it
+    """GAE(0.9, 0.8) per agent, from the env's team rewards, the values, terminations and truncations.
+
+    The dying team's episodes last 4 steps and end alternately by a time limit and by termination,
+    so a 14-step rollout holds a truncation (t = 3, 11) and a termination (t = 7) in mid-rollout
+    and ends in mid-episode. At a truncation each agent's reward is bootstrapped with its own value
+    of the terminal observation; at a termination it is not. The value normaliser is set away from
+    the identity, so that every value (each bootstrap included) is far from 0 whatever the weights.
+    """
+    gamma, lam = 0.9, 0.8
+    venv = DummyVecEnv([make_dying_team] * 2)
+    model = make_model("rpmat", venv, seed=0, policy_kwargs=SMALL_POLICY,
+                       **{**SMALL, "n_steps": 14, "batch_size": 28, "gamma": gamma, "gae_lambda": lam})
+    policy = model.policy
+    policy.value_norm.mean.fill_(2.0)
+    policy.value_norm.var.fill_(0.25)
+    recorder = StepRecorder()
+    buf = collect_rollout(model, recorder)  # no training: the policy is the one that acted
+    T, E, n = buf.buffer_size, buf.n_envs, buf.n_agents
+    rewards, dones = np.stack(recorder.rewards), np.stack(recorder.dones)  # (T, E): team reward, episode end
+
+    def value(obs: dict) -> np.ndarray:  # (batch, n) per-agent values
+        return policy.agent_values(obs_as_tensor(obs, "cpu")).numpy().astype(np.float64)
+
+    values = value({k: v.reshape(T * E, *v.shape[2:]) for k, v in buf.observations.items()}).reshape(T, E, n)
+    last_values = value(model._last_obs)  # (E, n): the observation after the rollout's last step
+    truncated = np.zeros((T, E), dtype=bool)
+    bootstrap = np.zeros((T, E, n))
+    for t, step_infos in enumerate(recorder.infos):
+        for e, info in enumerate(step_infos):
+            if dones[t, e] and info["TimeLimit.truncated"]:
+                truncated[t, e] = True
+                bootstrap[t, e] = value({k: v[None] for k, v in info["terminal_observation"].items()})[0]
+    terminated = dones & ~truncated
+    assert truncated[: T - 1].any() and terminated[: T - 1].any()  # both kinds of end, in mid-rollout
+    assert not dones[T - 1].any()  # the last step bootstraps from last_values
+    assert np.abs(bootstrap[truncated]).min() > 0.5
+
     for e in range(E):
-        gae = np.zeros(buf.n_agents)
-        for t in reversed(range(T - 1)):
-            non_terminal = 1.0 - starts[t + 1, e]
-            delta = rewards[t, e] + 0.9 * values[t + 1, e] * non_terminal - values[t, e]
-            gae = delta + 0.9 * 0.8 * non_terminal * (gae if t < T - 2 else advantages[T - 1, e])
-            np.testing.assert_allclose(advantages[t, e], gae, rtol=1e-4, atol=1e-5)
+        gae = np.zeros(n)
+        for t in reversed(range(T)):
+            next_value = last_values[e] if t == T - 1 else values[t + 1, e]
+            non_terminal = 0.0 if dones[t, e] else 1.0
+            reward = rewards[t, e] + gamma * bootstrap[t, e]  # bootstrap is 0 except at truncations
+            delta = reward + gamma * non_terminal * next_value - values[t, e]
+            gae = delta + gamma * lam * non_terminal * gae
+            np.testing.assert_allclose(buf.agent_advantages[t, e], gae, rtol=1e-5, atol=1e-5, err_msg=f"t={t} e={e}")
+            np.testing.assert_allclose(buf.agent_returns[t, e], gae + values[t, e], rtol=1e-5, atol=1e-5)
 
 
 def test_value_norm_tracks_returns():

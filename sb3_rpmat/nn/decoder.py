@@ -8,24 +8,26 @@ an MLP. So the agent at position ``k`` sees the actions of its predecessors and 
 
 * :meth:`OrderedDecoder.evaluate` scores stored actions in one teacher-forced pass, in the
   *stored* order (re-scoring in index order would break the PPO ratio, see REFERENCES).
-* :meth:`OrderedDecoder.generate` samples actions one position at a time. With ``mode="cache"``
-  each block keeps the keys/values of earlier positions, so the work per position is one token;
-  ``mode="recompute"`` reruns the decoder on the whole prefix at each position, as MAT does
-  (kept for the speed comparison; both give the same numbers up to float rounding).
+* :meth:`OrderedDecoder.generate` samples actions one position at a time with a key/value
+  cache: each block keeps the keys/values of earlier positions, so the work per position is one
+  token. (MAT instead reruns the decoder on the whole prefix at each position;
+  ``benchmarks/recompute.py`` keeps that way, for the speed comparison and the tests: both
+  give the same numbers up to float rounding.)
 
-Speed: at rollout sizes (a few envs, n <= 32, n_embd 64) a decoding position costs the number
-of tensor operations it dispatches, not their arithmetic. The cached mode
-(:mod:`sb3_rpmat.nn.incremental`) refolds the weights so that a position needs few operations
-(once per rollout inside :meth:`OrderedDecoder.fixed_weights`, else at every call), and
-everything that does not depend on the sampled actions (cross-attention queries, the start
-token's features, the log-probabilities) stays outside the per-position loop.
+Speed: at rollout sizes (a few envs, n <= 32, n_embd 64) a decoding position costs the number of
+tensor operations it dispatches, not their arithmetic. Each module refolds its own weights into
+an equivalent set that needs few operations per position (its ``folded()`` / ``incremental()``
+method; assembled in :mod:`sb3_rpmat.nn.incremental`, once per rollout inside
+:meth:`OrderedDecoder.fixed_weights`, else at every call), and everything that does not depend
+on the sampled actions (cross-attention queries, the start token's features, the sampling noise,
+the log-probabilities) stays outside the per-position loop.
 
 Tokens have ``action_dim + 1`` entries: the action (one-hot when discrete) and a start flag.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any, NamedTuple, cast
 
@@ -33,17 +35,14 @@ import torch as th
 import torch.nn.functional as F
 from torch import nn
 
-from sb3_rpmat.common.agent_distributions import (
-    MASKED_LOGIT,
-    AgentActionHead,
-    AgentDistribution,
-    MaskedCategorical,
-    MaskedDiagGaussian,
-    sample_gumbel,
-)
+from sb3_rpmat.common.agent_distributions import AgentActionHead, AgentDistribution
 from sb3_rpmat.nn.attention import MultiHeadAttention
-from sb3_rpmat.nn.encoder import mlp
-from sb3_rpmat.nn.incremental import StepFn, incremental
+from sb3_rpmat.nn.incremental import IncrementalBlock, IncrementalDecoder, StepFn
+from sb3_rpmat.nn.layers import GELULayer, layer_norm_args, mlp
+
+#: ``steps(enc) -> step``: how :meth:`OrderedDecoder.generate` computes each position's output
+#: from the encoder representations ``enc`` ``(batch, n, n_embd)`` in order positions
+StepsFactory = Callable[[th.Tensor], StepFn]
 
 
 def to_order(x: th.Tensor, order: th.Tensor) -> th.Tensor:
@@ -76,9 +75,11 @@ class DecoderBlock(nn.Module):
         x = self.ln2(enc + self.cross_attn(enc, x, causal=True))
         return self.ln3(x + self.mlp(x))
 
-
-def _linear(layer: nn.Linear, x: th.Tensor) -> th.Tensor:
-    return F.linear(x, layer.weight, layer.bias)
+    def incremental(self, batch: int, n: int, like: th.Tensor) -> IncrementalBlock:
+        """This block with folded weights and key/value caches for ``n`` positions of ``batch`` rows."""
+        norms = (layer_norm_args(self.ln1), layer_norm_args(self.ln2), layer_norm_args(self.ln3))
+        return IncrementalBlock(self.self_attn.folded(), self.cross_attn.folded(), norms, self.mlp.folded(),
+                                batch, n, like)
 
 
 class DecodeOutput(NamedTuple):
@@ -95,6 +96,7 @@ class OrderedDecoder(nn.Module):
     :param n_head: attention heads
     :param n_block: decoder blocks
     :param log_std_init: initial log-std of the Gaussian
+    :param std_bound: bound the Gaussian's std in ``(0, std_bound)`` (MAT: 0.5), ``None``: free log-std
     """
 
     def __init__(
@@ -105,18 +107,19 @@ class OrderedDecoder(nn.Module):
         n_head: int = 1,
         n_block: int = 1,
         log_std_init: float = -1.0,
+        std_bound: float | None = None,
     ) -> None:
         super().__init__()
         self.action_dim = action_dim
         self.discrete = discrete
-        self.token_embed = nn.Sequential(nn.Linear(action_dim + 1, n_embd, bias=False), nn.GELU())
+        self.token_embed = GELULayer(action_dim + 1, n_embd, bias=False)
         self.ln_in = nn.LayerNorm(n_embd)
         self.blocks = nn.ModuleList(DecoderBlock(n_embd, n_head) for _ in range(n_block))
-        self.head = nn.Sequential(nn.Linear(n_embd, n_embd), nn.GELU(), nn.LayerNorm(n_embd))
-        self.action_head = AgentActionHead(n_embd, action_dim, discrete, log_std_init)
-        #: folded weights kept by :func:`~sb3_rpmat.nn.incremental.incremental` inside
-        #: :meth:`fixed_weights` (``None`` outside)
-        self.kept_incremental: dict[Any, Any] | None = None
+        self.head = GELULayer(n_embd, n_embd, norm=True)
+        self.action_head = AgentActionHead(n_embd, action_dim, discrete, log_std_init, std_bound)
+        #: folded weights and caches kept by :meth:`cached_steps` inside :meth:`fixed_weights`
+        #: (``None`` outside)
+        self.kept_incremental: dict[Any, IncrementalDecoder] | None = None
 
     @contextmanager
     def fixed_weights(self) -> Iterator[None]:
@@ -183,86 +186,67 @@ class OrderedDecoder(nn.Module):
         order: th.Tensor,
         mask: th.Tensor | None,
         deterministic: bool = False,
-        mode: str = "cache",
+        steps: StepsFactory | None = None,
     ) -> DecodeOutput:
         """Sample actions position by position in ``order``.
 
-        The two modes differ only in how a position's action-head output is computed; sampling
-        (the noise of all positions is drawn at once) and the log-probabilities (computed once
-        for all positions, by the distribution class :meth:`evaluate` uses) are shared. A mask
-        of all ones is dropped (it changes no number).
+        The noise of every position is drawn at once (:meth:`AgentActionHead.predrawn
+        <sb3_rpmat.common.agent_distributions.AgentActionHead.predrawn>`) and the
+        log-probabilities are computed once for all positions, by the distribution class
+        :meth:`evaluate` uses. A mask of all ones is dropped (it changes no number).
 
         :param o_hat: ``(batch, n, n_embd)`` agent-indexed
         :param order: ``(batch, n)``: ``order[:, k]`` is the agent acting at position ``k``
         :param mask: ``(batch, n, A)`` agent-indexed action mask, or ``None``
         :param deterministic: mode of each conditional instead of a sample
-        :param mode: ``"cache"`` (incremental, keys/values kept) or ``"recompute"`` (MAT-style
-            full-prefix pass at every position)
+        :param steps: how a position's action-head output is computed (``steps(enc) -> step``);
+            ``None``: the cached decoding, :meth:`cached_steps`. (``benchmarks/recompute.py``
+            passes MAT's full-prefix recompute here.)
         """
-        if mode not in ("cache", "recompute"):
-            raise ValueError(f"decode mode must be 'cache' or 'recompute', got {mode!r}")
         batch, n, _ = o_hat.shape
         enc = to_order(o_hat, order)  # (batch, n, n_embd) in order positions
         if mask is not None and bool((mask == 1).all()):
             mask = None
         mask_sorted = None if mask is None else to_order(mask, order)
-        step = self._cached_steps(enc) if mode == "cache" else self._recomputed_steps(enc)
-        log_std = None if self.discrete else cast(th.Tensor, self.action_head.log_std)
-        # The noise of every position is drawn at once and each position only adds its share:
-        # discrete, Gumbel noise plus MASKED_LOGIT at unavailable actions (argmax of logits +
-        # Gumbel is an exact categorical sample); continuous, std * N(0, 1) (times the dim mask).
-        noise_at: tuple[th.Tensor | None, ...] = (None,) * n
-        dim_mask_at: tuple[th.Tensor | None, ...] = (None,) * n
-        if self.discrete:
-            noise = None if deterministic else sample_gumbel(enc.new_empty(batch, n, self.action_dim))
-            if mask_sorted is not None:
-                blocked = th.where(mask_sorted > 0.5, 0.0, MASKED_LOGIT)
-                noise = blocked if noise is None else noise + blocked
-            if noise is not None:
-                noise_at = noise.split(1, dim=1)  # (batch, 1, A) each
-        else:
-            assert log_std is not None
-            if not deterministic:
-                noise_at = (th.randn(batch, n, self.action_dim, dtype=enc.dtype, device=enc.device)
-                            * log_std.exp()).split(1, dim=1)
-            if mask_sorted is not None:
-                dim_mask_at = mask_sorted.split(1, dim=1)
+        step = (self.cached_steps if steps is None else steps)(enc)
+        sampler = self.action_head.predrawn((batch, n, self.action_dim), mask_sorted, deterministic, enc)
+        sample = sampler.sample
         actions: list[th.Tensor] = []
         outputs: list[th.Tensor] = []
         action = None
         for k in range(n):  # a position's tensors are (batch, 1, ...)
             out = step(k, action)  # (batch, 1, A): logits or Gaussian means
-            noise_k = noise_at[k]
-            action = out if noise_k is None else out + noise_k
-            if self.discrete:
-                action = action.argmax(-1)  # (batch, 1)
-            else:
-                dim_mask = dim_mask_at[k]
-                if dim_mask is not None:
-                    action = action * dim_mask
+            action = sample(k, out)  # (batch, 1) long or (batch, 1, A)
             actions.append(action)
             outputs.append(out)
         acts = th.cat(actions, 1)  # (batch, n) or (batch, n, A), order positions
-        outs = th.cat(outputs, 1)  # (batch, n, A)
-        dist: AgentDistribution = (
-            MaskedCategorical(outs, mask_sorted) if log_std is None else MaskedDiagGaussian(outs, log_std, mask_sorted)
-        )
+        dist = sampler.distribution(th.cat(outputs, 1))
         return DecodeOutput(from_order(acts, order), from_order(dist.log_prob(acts), order))
 
-    def _recomputed_steps(self, enc: th.Tensor) -> StepFn:
-        """MAT-style: the full decoder on the whole prefix ``0..k``, keeping position ``k``."""
+    # incremental decoding ----------------------------------------------------------------------
+    def incremental(self, batch: int, n: int, like: th.Tensor) -> IncrementalDecoder:
+        """The decoder with folded weights and key/value caches for ``n`` positions of ``batch`` rows
+        (dtype and device of ``like``); see :mod:`sb3_rpmat.nn.incremental`."""
+        return IncrementalDecoder(
+            [cast(DecoderBlock, block).incremental(batch, n, like) for block in self.blocks],
+            self.token_embed.folded(), layer_norm_args(self.ln_in), self.head.folded(),
+            self.action_head.folded(), self.discrete, batch,
+        )
+
+    def cached_steps(self, enc: th.Tensor) -> StepFn:
+        """The step function of cached decoding on ``enc`` ``(batch, n, n_embd)`` (order positions).
+
+        The weights are refolded at every call, except inside :meth:`fixed_weights` (a rollout),
+        where the folded weights and caches of the first call are reused by the calls with the
+        same batch size and number of agents. (Parameter version counters cannot tell when to
+        refold: fused optimizers do not bump them.)
+        """
         batch, n, _ = enc.shape
-        tokens = enc.new_zeros(batch, n, self.action_dim + 1)
-        tokens[:, 0] = self.start_token(batch, enc)
-        out_layer = cast(nn.Linear, self.action_head.net)
-
-        def step(k: int, previous: th.Tensor | None) -> th.Tensor:
-            if previous is not None:
-                tokens[:, k : k + 1] = self.action_token(previous)
-            return _linear(out_layer, self.features(tokens[:, : k + 1], enc[:, : k + 1])[:, k : k + 1])
-
-        return step
-
-    def _cached_steps(self, enc: th.Tensor) -> StepFn:
-        """Incremental decoding with refolded weights and per-layer key/value caches."""
-        return incremental(self, enc)
+        key = (batch, n, enc.dtype, enc.device)  # what the caches depend on besides the weights
+        kept = self.kept_incremental
+        state = None if kept is None else kept.get(key)
+        if state is None:
+            state = self.incremental(batch, n, enc)
+            if kept is not None:
+                kept[key] = state
+        return state.steps(enc)

@@ -12,11 +12,9 @@ import torch as th
 from torch import nn
 
 from sb3_rpmat.nn.attention import MultiHeadAttention
+from sb3_rpmat.nn.layers import mlp
 
-
-def mlp(in_dim: int, out_dim: int, hidden: int) -> nn.Sequential:
-    """Linear -> GELU -> Linear."""
-    return nn.Sequential(nn.Linear(in_dim, hidden), nn.GELU(), nn.Linear(hidden, out_dim))
+__all__ = ["EncoderBlock", "MATEncoder", "mlp"]  # mlp: imported from here by the role encoder and RGCA
 
 
 class EncoderBlock(nn.Module):
