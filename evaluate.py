@@ -3,7 +3,7 @@
     python evaluate.py logs/rpmat/ant8x1_1                      # 32 deterministic episodes of the final model
     python evaluate.py logs/rpmat/ant8x1_1 --best --stochastic -n 10
     python evaluate.py logs/rpmat/order_game_1 --orders         # who acts first; leader-first rate
-    python evaluate.py logs/rpmat/order_game_1 --credit         # RGCA scores vs marginal contributions (Fig. 4)
+    python evaluate.py logs/rpmat/order_game_1 --credit         # RGCA scores vs marginal contributions by role (Fig. 4)
     python evaluate.py logs/rpmat/ant8x1_1 --video ant.mp4      # headless: MUJOCO_GL=egl (the default on Linux)
     python evaluate.py some.zip --env order_game --env-kwargs n_agents:2
     python evaluate.py --report logs/rpmat logs/mat logs/mappo --out report/
@@ -47,9 +47,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     arg("--orders", action="store_true", help="order / role statistics: a table and a heat-map PNG")
     arg("--orders-png", default=None, help="where to write the heat-map (default: <run folder>/orders.png)")
     arg("--credit", action="store_true",
-        help="credit study: priority scores vs marginal contributions by role; a table, a PNG and a JSON")
+        help="credit study: priority scores vs marginal contributions, per role (Spearman of the role means, "
+             "bootstrap CI over episodes) and per step; a table, a CSV, a PNG and a JSON")
     arg("--credit-out", default=None, metavar="DIR",
-        help="where to write credit.png, credit.json, credit.npz (default: the run folder)")
+        help="where to write credit.csv, credit.png, credit.json, credit.npz (default: the run folder)")
     arg("--video", default=None, metavar="OUT",
         help="render one episode to OUT (.mp4 needs imageio-ffmpeg; .gif uses Pillow)")
     arg("--video-length", type=int, default=1000, help="at most this many frames")
@@ -118,7 +119,8 @@ def run(args: argparse.Namespace) -> dict:
         except ValueError as exc:
             raise ExperimentError(f"--credit: {exc}") from None
         out = Path(args.credit_out) if args.credit_out else run.checkpoint.parent
-        files = credit.save_credit_study(study, out, title=f"{run.algo or ''} {run.env}".strip())
+        seed = f", training seed {run.config['seed']}" if run.config.get("seed") is not None else ""
+        files = credit.save_credit_study(study, out, title=f"{run.algo or ''} {run.env}{seed}".strip())
         print(study.markdown())
         print("credit study: " + ", ".join(str(p) for p in files.values()))
         result["credit"] = study

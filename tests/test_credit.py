@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import sys
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -122,13 +124,100 @@ def test_per_role_means_are_min_max_normalised():
     contributions = 0.1 * (rng.random((80, 2)) + 2 * groups)
     summary = credit.summarize(scores, contributions, groups, n_boot=50)
     norm = (contributions - contributions.min()) / (contributions.max() - contributions.min())
+    norm_s = (scores - scores.min()) / (scores.max() - scores.min())  # each quantity with its own min and max
     rows = {row["group"]: row for row in summary["groups"]}
     assert sorted(rows) == [0, 1, 2] and sum(row["count"] for row in rows.values()) == 160
     for g, row in rows.items():
         assert row["contribution_norm_mean"] == pytest.approx(norm[groups == g].mean())
-        assert 0.0 <= row["score_norm_mean"] <= 1.0
+        assert row["score_norm_mean"] == pytest.approx(norm_s[groups == g].mean())
+        assert row["score_norm_std"] == pytest.approx(norm_s[groups == g].std())
     assert summary["group_spearman"] == pytest.approx(1.0)
     assert summary["leader"] is None
+
+
+def _role_study(seed: int, n_roles: int = 5, n_episodes: int = 40, length: int = 4, shuffle: bool = False):
+    """Synthetic records: roles drawn at random; role r scores about r and contributes about 0.2 r."""
+    rng = np.random.default_rng(seed)
+    groups = rng.integers(n_roles, size=(n_episodes * length, 3))
+    scores = groups + 0.5 * rng.random(groups.shape)
+    contributions = 0.1 * (2 * groups + rng.random(groups.shape))
+    if shuffle:  # contributions no longer depend on the role
+        contributions = rng.permutation(contributions.ravel()).reshape(groups.shape)
+    return scores, contributions, groups, np.repeat(np.arange(n_episodes), length)
+
+
+def test_role_correlation_is_one_with_a_tight_ci_when_higher_roles_score_and_contribute_more():
+    scores, contributions, groups, episodes = _role_study(0)
+    scores[3, 1] = contributions[3, 1] = np.nan  # a dead agent is left out
+    summary = credit.summarize(scores, contributions, groups, n_boot=500, episodes=episodes)
+    assert summary["group_spearman"] == pytest.approx(1.0)
+    assert summary["group_ci"] == pytest.approx([1.0, 1.0]) and summary["group_boot_valid"] == 1.0
+    assert summary["n_boot_episodes"] == 40
+    reversed_rho, low, high, _ = credit.role_spearman_with_ci(scores, -contributions, groups, episodes, n_boot=200)
+    assert reversed_rho == pytest.approx(-1.0) and low == pytest.approx(-1.0) and high == pytest.approx(-1.0)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_role_ci_contains_zero_and_is_wide_when_contributions_ignore_the_role(seed):
+    scores, contributions, groups, episodes = _role_study(seed, shuffle=True)
+    rho, low, high, valid = credit.role_spearman_with_ci(scores, contributions, groups, episodes, n_boot=1000)
+    assert low < 0 < high and high - low > 1.0 and low <= rho <= high
+    assert valid > 0.99
+
+
+def test_role_bootstrap_resamples_whole_episodes():
+    scores, contributions, groups, episodes = _role_study(1, n_roles=4, shuffle=True)  # an interval of some width
+    base = credit.role_spearman_with_ci(scores, contributions, groups, episodes, n_boot=400, seed=7)
+    # every episode's steps repeated 5 times within the same episode: the same episodes, the same role means,
+    # the same resamples, so the same estimate and interval (a bootstrap over steps would narrow it)
+    order = np.argsort(np.repeat(np.arange(len(episodes)), 5), kind="stable")
+    repeat = [np.repeat(a, 5, axis=0)[order] for a in (scores, contributions, groups, episodes)]
+    assert credit.role_spearman_with_ci(*repeat, n_boot=400, seed=7) == pytest.approx(base)
+    as_steps = credit.role_spearman_with_ci(*repeat[:3], np.arange(len(repeat[3])), n_boot=400, seed=7)
+    assert as_steps[2] - as_steps[1] < base[2] - base[1]
+
+
+def test_role_correlation_needs_two_roles():
+    scores, contributions, _, episodes = _role_study(2)
+    rho, low, high, valid = credit.role_spearman_with_ci(scores, contributions, np.zeros_like(scores, int),
+                                                         episodes, n_boot=50)
+    assert np.isnan([rho, low, high]).all() and valid == 0.0
+
+
+def test_leader_share_per_role():
+    rng = np.random.default_rng(4)
+    leaders = rng.integers(3, size=60)
+    groups = np.where(np.arange(3)[None, :] == leaders[:, None], 7, rng.integers(2, size=(60, 3)))  # leader: role 7
+    leaders[:10] = -1  # unknown leader: left out of the share
+    table = credit.role_table(rng.random((60, 3)), rng.random((60, 3)), groups, np.arange(60) // 4, leaders)
+    shares = {row["group"]: row["leader_share"] for row in table}
+    assert shares[7] == 1.0 and shares[0] == 0.0 and shares[1] == 0.0
+    assert {row["group"]: row["episodes"] for row in table}[7] == 15
+    assert all(row["leader_share"] is None for row in credit.role_table(*(rng.random((8, 2)),) * 2,
+                                                                        np.zeros((8, 2), int), np.arange(8)))
+
+
+def test_table_roles_are_the_argmax_roles_counted_and_episodes_are_numbered(tmp_path):
+    model = make_model("rpmat", _game(n_envs=2, seed=5), n_steps=8, batch_size=8)
+    study = credit.run_credit_study(model, _game(n_envs=2, seed=5), n_episodes=5, n_boot=100)
+    counted: Counter[int] = Counter()
+    for obs, out, _ in credit.Rollout(model, _game(n_envs=2, seed=5), n_episodes=5):  # the same episodes again
+        counted.update(out.roles.argmax(-1)[th.as_tensor(obs["alive"]) > 0].tolist())
+    table = {row["group"]: row["count"] for row in study.summary["groups"]}
+    assert table == dict(counted) and len(table) >= 2
+    # 2 envs end their 4-step episodes together: 6 episodes, ids 0..5, one leader each
+    assert sorted(Counter(study.episodes.tolist()).items()) == [(e, 4) for e in range(6)]
+    for e in range(6):
+        assert len(set(study.leaders[study.episodes == e])) == 1
+    assert study.summary["n_boot_episodes"] == 6
+    path = credit.write_role_table(study, tmp_path / "credit.csv")
+    with open(path) as fh:
+        rows = list(csv.DictReader(fh))
+    assert [int(r["role"]) for r in rows] == sorted(table) and [int(r["count"]) for r in rows] == list(
+        table[g] for g in sorted(table))
+    for r, row in zip(rows, study.summary["groups"]):
+        assert float(r["score_norm_mean"]) == pytest.approx(row["score_norm_mean"], rel=1e-5)
+        assert float(r["leader_share"]) == pytest.approx(row["leader_share"], rel=1e-5)
 
 
 @pytest.mark.parametrize("algo", LEARNED_ORDER)
@@ -165,17 +254,26 @@ def runs(tmp_path_factory) -> dict[str, Path]:
     return {algo: _train(algo, folder) for algo in ("rpmat", "mappo")}
 
 
-def test_cli_credit_writes_table_png_and_json(runs, tmp_path, capsys):
+def test_cli_credit_writes_table_csv_png_and_json(runs, tmp_path, capsys):
     result = evaluate.main([str(runs["rpmat"]), "-n", "4", "--credit", "--credit-out", str(tmp_path)])
     study = result["credit"]
     out = capsys.readouterr().out
     assert "Spearman(score, contribution)" in out and "| role " in out and "leader contribution" in out
+    assert "Spearman of the role means" in out or "only one role occurred" in out
+    for row in study.summary["groups"]:  # the printed table has every role's row
+        assert f"| role {row['group']} | {row['count']} | {row['episodes']} |" in out
     saved = json.loads((tmp_path / "credit.json").read_text(), parse_constant=lambda c: pytest.fail(c))
     assert saved["spearman"] == pytest.approx(study.summary["spearman"]) and len(saved["ci"]) == 2
+    assert len(saved["group_ci"]) == 2 and saved["n_boot_episodes"] == 4
     assert saved["n_steps"] == 16 and saved["leader"]["steps"] == 16  # 4 episodes of 4 steps, n_envs=1
     assert (tmp_path / "credit.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with open(tmp_path / "credit.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [(int(r["role"]), int(r["count"])) for r in rows] == [(g["group"], g["count"]) for g in saved["groups"]]
+    assert sum(int(r["count"]) for r in rows) == saved["n_agent_steps"] == 32
     with np.load(tmp_path / "credit.npz") as raw:
         np.testing.assert_array_equal(raw["contributions"], study.contributions)
+        np.testing.assert_array_equal(raw["episodes"], np.repeat(np.arange(4), 4))
 
 
 def test_cli_credit_on_mappo_is_one_line_and_nonzero(runs, capsys):
