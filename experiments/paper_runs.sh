@@ -18,9 +18,9 @@ done_already() {  # done_already DIR SEED ENV: a finished run (final zip) of thi
     return 1
 }
 
-order() {  # order game, k=4, T=4, both reveal modes; n=2 (40k env steps) or N_AGENTS=4 (ORDER_STEPS)
+order() {  # order game, k=4, T=4, both reveal modes (or REVEALS); n=2 (40k env steps) or N_AGENTS=4 (ORDER_STEPS)
     local n=${N_AGENTS:-2} steps=${ORDER_STEPS:-40000} group
-    for reveal in first always; do
+    for reveal in ${REVEALS:-first always}; do
         group=order_$reveal$([ "$n" = 2 ] || echo "_n$n")
         for seed in $SEEDS; do
             for algo in $PRESETS; do

@@ -9,9 +9,9 @@
 # Schedules: "lin_5e-5" decays linearly to 0.
 
 # MAT's MA-MuJoCo settings (lr 5e-5, 10 epochs, clip 0.05, entropy 0.001, grad norm 0.5,
-# gamma 0.99, lambda 0.95, 1 block, 64 wide, 1 head, ValueNorm + Huber 10), adapted to 2 cores:
-# 8 envs x 500 steps = 4000 samples per update and minibatches of 100 (40 per epoch), as MAT's
-# 40 envs x 100 steps in 40 minibatches. Budget 1M env steps (the paper: 10M; pass -n 1e7).
+# gamma 0.99, lambda 0.95, 1 block, 64 wide, 1 head, ValueNorm + Huber 10): 8 envs x 500 steps
+# = 4000 samples per update and minibatches of 100 (40 per epoch) by default; the MuJoCo
+# sections below use MAT's 40 envs x 100 steps. Budget 1M env steps (the paper: 10M; -n 1e7).
 default: &mujoco
   n_timesteps: 1.0e6
   n_envs: 8
@@ -34,11 +34,21 @@ default: &mujoco
   huber_delta: 10.0
   policy_kwargs: {n_embd: 64, n_head: 1, n_block: 1}
 
-ant8x1: *mujoco
-ant4x2: *mujoco
-ant2x4: *mujoco
-halfcheetah6x1: *mujoco
-halfcheetah2x3: *mujoco
+# MaMuJoCo: MAT's own MA-MuJoCo setup (train_mujoco.sh of the official MAT) over the settings
+# above: 40 envs x 100 steps = 4000 samples per update in 40 minibatches of 100, the value
+# clipped with the policy's clip (0.05), ValueNorm updated per minibatch, Gaussian std bounded
+# at 0.5 (start 0.37). Observations: the env z-scores each agent's own (standardize_obs, the
+# registry default for MuJoCo), no running statistics on top.
+ant8x1: &mat_mujoco
+  n_envs: 40
+  n_steps: 100
+  normalize: false
+  clip_range_vf: 0.05
+  policy_kwargs: {std_bound: 0.5, log_std_init: -1.0}
+ant4x2: *mat_mujoco
+ant2x4: *mat_mujoco
+halfcheetah6x1: *mat_mujoco
+halfcheetah2x3: *mat_mujoco
 
 # MPE simple_spread (3 agents, 25-step episodes, 5 discrete actions): MAT's discrete settings
 # (lr 5e-4, entropy 0.01) with PPO's usual clip 0.2; 8 envs x 200 steps per update.
