@@ -73,9 +73,10 @@ def test_train_run_folder_and_ppo_load(algo, tmp_path):
 
 @pytest.mark.parametrize("vec_env", ["dummy", "batched"])
 def test_ant_run_normalisation_keeps_agent_ids(tmp_path, vec_env):
+    # running statistics on (MuJoCo's MAT settings have them off: the env z-scores each agent's obs)
     result = train.main(["--env", "ant8x1", "-n", "64", "--hyperparams", "n_envs:2", "n_steps:16", "batch_size:16",
-                         "n_epochs:1", "--eval-freq", "0", "--save-freq", "0", "--no-progress", "--verbose", "0",
-                         "--seed", "1", "-f", str(tmp_path), "--vec-env", vec_env])
+                         "normalize:true", "n_epochs:1", "--eval-freq", "0", "--save-freq", "0", "--no-progress",
+                         "--verbose", "0", "--seed", "1", "-f", str(tmp_path), "--vec-env", vec_env])
     run_dir = result["run_dir"]
     assert result["model"].num_timesteps == 64
     assert len((run_dir / "1.monitor.csv").read_text().splitlines()) >= 2  # the workers' Monitor files
