@@ -8,7 +8,7 @@ PYTEST_ARGS ?= -m "not slow"
 # every pip call of the install targets (the extras' scripts included) obeys the lock
 export PIP_CONSTRAINT := $(CURDIR)/constraints.txt
 
-.PHONY: install extras test test-all slow lint type check bench train clean lock upgrade-check
+.PHONY: install extras test test-all slow sweep-check lint type check bench train clean lock upgrade-check
 
 $(BIN)/.installed: setup.cfg pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -31,14 +31,17 @@ upgrade-check:  ## the quick suite on the newest versions setup.cfg allows (scra
 test: install  ## the default suite (minutes on 2 cores)
 	$(BIN)/python -m pytest -n 2 $(PYTEST_ARGS)
 
-slow: install  ## slow learning checks only
-	$(BIN)/python -m pytest -m slow -n 2 -rP
+slow: install  ## slow learning checks only (the sweep's timing checks run alone: sweep-check)
+	$(BIN)/python -m pytest -m slow -n 2 -rP --ignore=tests/test_sweep.py
+
+sweep-check: install  ## the sweep's slow checks (parallel speed-up, Ctrl-C), alone on the machine
+	$(BIN)/python -m pytest -p no:xdist -m slow -rs tests/test_sweep.py
 
 test-all: install
 	$(BIN)/python -m pytest -n 2
 
 lint: install
-	$(BIN)/ruff check sb3_rpmat envs tests benchmarks train.py evaluate.py
+	$(BIN)/ruff check sb3_rpmat envs tests benchmarks scripts train.py evaluate.py sweep.py
 
 type: install
 	$(BIN)/mypy

@@ -54,8 +54,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-def run(args: argparse.Namespace, argv: list[str]) -> dict:
-    """Train; return {"model", "run_dir", "path", "interrupted"}."""
+def run(args: argparse.Namespace, argv: list[str], hooks: experiment.RunHooks | None = None) -> dict:
+    """Train; return {"model", "run_dir", "path", "interrupted"}. ``hooks``: what a sweep trial adds (RunHooks)."""
     if args.threads > 0:
         th.set_num_threads(args.threads)
     resume = args.trained_agent is not None
@@ -88,6 +88,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict:
         seed = args.seed if args.seed is not None else int(np.random.randint(2**31 - 1))
         run_dir = experiment.new_run_dir(args.log_folder, algo, env_name)
         experiment.save_config(run_dir, dict(algo=algo, env=env_name, env_kwargs=env_kwargs, seed=seed, hyperparams=hp))
+    if hooks is not None:
+        hooks.on_run_dir(run_dir)
     n_timesteps, n_envs = int(hp["n_timesteps"]), int(hp.get("n_envs", 1))
     algo_kwargs, policy_kwargs = experiment.model_kwargs(hp)
 
@@ -127,7 +129,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict:
     # 4. learn, with checkpoints, evaluations and Ctrl-C / SIGTERM handling
     callback, interrupt, evaluation = experiment.make_callbacks(
         run_dir, n_envs, eval_env, eval_freq, int(hp.get("eval_episodes", 5)), save_freq,
-        resume_at=done_steps if resume else None, verbose=args.verbose,
+        resume_at=done_steps if resume else None, verbose=args.verbose, hooks=hooks,
     )
     experiment.append_command(run_dir, argv)
     what = f"{algo} on {env_name}" + (f" {env_kwargs}" if env_kwargs else "")

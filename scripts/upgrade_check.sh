@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Does a fresh install of the newest versions setup.cfg allows still pass the quick suite?
 #
-# Builds a scratch venv WITHOUT constraints.txt (torch stays pinned to the CPU build: an
-# unpinned torch is a multi-GB CUDA download), installs the package with its test and sweep
+# Builds a scratch venv WITHOUT constraints.txt (torch stays pinned to the CPU build, also
+# against the eager upgrade: an unpinned torch is a multi-GB CUDA download), installs the package with its test and sweep
 # extras, prints every package whose version differs from the lock, then runs the quick suite.
 # Exit status: the suite's. It never touches .venv or constraints.txt; CI runs it without
 # letting it fail the build (make upgrade-check), so drift is reported before it breaks a clone.
@@ -19,7 +19,11 @@ rm -rf "$VENV"
 "$PY" -m venv "$VENV"
 "$VENV/bin/python" -m pip install -q --upgrade pip
 "$VENV/bin/python" -m pip install -q "$TORCH"
-"$VENV/bin/python" -m pip install -q --upgrade --upgrade-strategy eager -e ".[test,sweep]"
+# torch stays where it is (an eager upgrade would fetch a multi-GB CUDA build); all else: newest
+only_torch=$(mktemp)
+trap 'rm -f "$only_torch"' EXIT
+echo "$TORCH" > "$only_torch"
+PIP_CONSTRAINT="$only_torch" "$VENV/bin/python" -m pip install -q --upgrade --upgrade-strategy eager -e ".[test,sweep]"
 
 echo "== versions that differ from constraints.txt (lock -> newest allowed) =="
 "$VENV/bin/python" - <<'PYEOF'

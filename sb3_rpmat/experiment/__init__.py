@@ -23,14 +23,17 @@ The package, one module per concern:
 - :mod:`~sb3_rpmat.experiment.hyperparams`: hyperparameter files, command-line values, validation
 - :mod:`~sb3_rpmat.experiment.runs`: run folders, ``config.yml``, checkpoint and statistics paths
 - :mod:`~sb3_rpmat.experiment.vec_env`: the vectorised env (:class:`JointVecNormalize`, :class:`SuccessInfo`)
-- :mod:`~sb3_rpmat.experiment.callbacks`: checkpoints, evaluation, interrupt handling, saving
+- :mod:`~sb3_rpmat.experiment.callbacks`: checkpoints, evaluation, interrupt handling, saving, :class:`RunHooks`
 - :mod:`~sb3_rpmat.experiment.loading`: loading a run back, :func:`evaluate`, :func:`record_video`
 
-Every public name is importable from ``sb3_rpmat.experiment`` itself.
+Every public name is importable from ``sb3_rpmat.experiment`` itself. Sweeps and searches on Ray
+Tune (``sweep.py``, the ``[sweep]`` extra) live in :mod:`~sb3_rpmat.experiment.sweep`, imported on
+its own so that the rest works without Ray.
 """
 
 from sb3_rpmat.experiment.callbacks import (
     InterruptCallback,
+    RunHooks,
     SaveVecNormalizeCallback,
     make_callbacks,
     save_checkpoint,
@@ -93,6 +96,7 @@ __all__ = [
     "InterruptCallback",
     "JointVecNormalize",
     "LoadedRun",
+    "RunHooks",
     "SaveVecNormalizeCallback",
     "SuccessInfo",
     "append_command",

@@ -59,6 +59,26 @@ class SaveVecNormalizeCallback(BaseCallback):
         return True
 
 
+class RunHooks:
+    """What a caller of ``train.py``'s ``run`` other than its command line adds to a run (a sweep trial).
+
+    The defaults change nothing; a subclass can learn the run folder, replace the interrupt
+    callback (e.g. to stop on a request that is not a signal) and act after every evaluation.
+    """
+
+    def on_run_dir(self, run_dir: Path) -> None:
+        """Called once the run folder exists (new or resumed), before anything is built or trained."""
+
+    def interrupt(self) -> InterruptCallback:
+        """The callback whose ``requested`` makes ``run`` stop and save a checkpoint."""
+        return InterruptCallback()
+
+    def after_eval(self) -> BaseCallback | None:
+        """Run after every evaluation (``EvalCallback``'s ``callback_after_eval``; its ``parent`` is the
+        ``EvalCallback``, ``evaluations.npz`` is already written)."""
+        return None
+
+
 def _restore_evaluations(callback: EvalCallback, path: Path, up_to: int) -> None:
     """Continue ``evaluations.npz`` (and the best score) from an earlier part of the run."""
     if not path.is_file():
@@ -83,14 +103,17 @@ def make_callbacks(
     save_freq: int,
     resume_at: int | None = None,
     verbose: int = 1,
+    hooks: RunHooks | None = None,
 ) -> tuple[CallbackList, InterruptCallback, EvalCallback | None]:
     """Checkpoints, evaluation and interrupt handling; frequencies are in env steps (divided by ``n_envs``).
 
     :param resume_at: ``num_timesteps`` of the model being resumed (keeps earlier evaluations)
     :param verbose: 1 prints each evaluation
+    :param hooks: the interrupt callback and the after-evaluation callback to use (:class:`RunHooks`)
     :return: the list to pass to ``learn``, the interrupt callback, the eval callback (or ``None``)
     """
-    interrupt = InterruptCallback()
+    hooks = hooks or RunHooks()
+    interrupt = hooks.interrupt()
     callbacks: list[BaseCallback] = [interrupt]
     if save_freq > 0:
         callbacks.append(CheckpointCallback(max(save_freq // n_envs, 1), str(run_dir), "rl_model",
@@ -101,6 +124,7 @@ def make_callbacks(
             eval_env, n_eval_episodes=eval_episodes, eval_freq=max(eval_freq // n_envs, 1),
             log_path=str(run_dir), best_model_save_path=str(run_dir), deterministic=True, verbose=verbose,
             callback_on_new_best=SaveVecNormalizeCallback(run_dir / "best_model_vecnormalize.pkl"),
+            callback_after_eval=hooks.after_eval(),
         )
         if resume_at is not None:
             _restore_evaluations(eval_callback, run_dir / "evaluations.npz", resume_at)

@@ -1,0 +1,2 @@
+# IPPO: MAPPO's space (mappo.yml).
+inherit: mappo

@@ -1,0 +1,18 @@
+# MAPPO (plain SB3 PPO with MAPPOPolicy) for `sweep.py --tune --algo mappo`; the layout and the
+# distributions are described in transformer.yml. Around SB3's PPO defaults (hyperparams/mappo.yml).
+default:
+  learning_rate: {loguniform: [3.0e-5, 3.0e-3]}
+  clip_range: {uniform: [0.1, 0.3]}
+  n_epochs: {int: [3, 15]}
+  ent_coef: {loguniform: [1.0e-5, 3.0e-2]}
+  gae_lambda: {uniform: [0.9, 0.99]}
+  rollout: {choice: ["8x128", "8x256", "16x256"]}
+  minibatches: {choice: [4, 16, 32]}
+
+spread:
+  rollout: {choice: ["8x100", "8x200", "16x100"]}
+  minibatches: {choice: [2, 4, 8]}
+
+order_game:
+  rollout: {choice: ["8x32", "16x32", "16x64"]}
+  minibatches: {choice: [1, 2, 4]}

@@ -1,0 +1,31 @@
+# Search space shared by the transformer presets (rpmat, rpmat_recurrent, pmat, rpmat_fix,
+# rpmat_random, mat, mat_random) for `python sweep.py --tune --algo A --env E`: Optuna (Ray Tune's
+# OptunaSearch) samples one point per trial, ASHA stops weak trials on their evaluation returns.
+# Their files say `inherit: transformer` and add their own keys. Not an algorithm.
+#
+# Layout of a hyperparameter file (`default`, then one section per env merged over it; an env
+# section replaces a distribution whole). Each value is one distribution:
+#   {loguniform: [low, high]}  {uniform: [low, high]}  {int: [low, high]}  {logint: [low, high]}
+#   {choice: [a, b, ...]}      (int bounds are both included)
+# Keys: the preset's constructor arguments and policy_kwargs keys (checked like --hyperparams),
+# plus `rollout` ("<n_envs>x<n_steps>") and `minibatches` (batch_size = rollout size / minibatches).
+# Everything else comes from hyperparams/<algo>.yml; a key given with --hyperparams is fixed.
+
+# MA-MuJoCo around MAT's settings (lr 5e-5, clip 0.05, 10 epochs, 4000 samples in 40 minibatches)
+default:
+  learning_rate: {loguniform: [1.0e-5, 1.0e-3]}
+  clip_range: {uniform: [0.05, 0.3]}
+  n_epochs: {int: [2, 15]}
+  ent_coef: {loguniform: [1.0e-4, 3.0e-2]}
+  rollout: {choice: ["4x1000", "8x500", "16x250"]}
+  minibatches: {choice: [10, 20, 40]}
+
+# MPE spread: 25-step episodes
+spread:
+  rollout: {choice: ["8x100", "8x200", "16x100"]}
+  minibatches: {choice: [2, 4, 8]}
+
+# order game: one-shot steps, 4-step episodes (hyperparams keep gamma 0, no normalisations)
+order_game:
+  rollout: {choice: ["8x32", "16x32", "16x64"]}
+  minibatches: {choice: [1, 2, 4]}

@@ -1,0 +1,203 @@
+"""Search spaces of ``sweep.py --tune``: ``hyperparams/search/<algo>.yml`` -> Ray Tune domains -> hyperparameters.
+
+A search-space file has the layout of a hyperparameter file (``inherit: <stem>``, a ``default``
+section, one section per env merged over it) but each value is a distribution, one key each::
+
+    learning_rate: {loguniform: [1.0e-5, 1.0e-3]}
+    clip_range: {uniform: [0.05, 0.3]}
+    n_epochs: {int: [2, 15]}                  # both ends included; logint: log-spaced
+    rollout: {choice: ["8x500", "16x250"]}    # n_envs x n_steps
+    minibatches: {choice: [10, 20, 40]}       # batch_size = n_envs * n_steps / minibatches
+    policy_kwargs:
+      score_scale: {uniform: [1.0, 10.0]}
+
+``rollout`` and ``minibatches`` are the two keys that are not hyperparameters themselves
+(:data:`DERIVED_KEYS`); every other key is a constructor argument or a ``policy_kwargs`` key of
+the preset, checked like ``train.py --hyperparams``. An env section replaces a distribution
+whole (it is not merged key by key).
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from sb3_rpmat.experiment.errors import ExperimentError
+from sb3_rpmat.experiment.hyperparams import HYPERPARAMS_DIR, _coerce, get_algo, merge, validate_hyperparams
+
+SEARCH_DIR = HYPERPARAMS_DIR / "search"
+#: distribution names of a search-space file
+DISTRIBUTIONS = ("loguniform", "uniform", "int", "logint", "choice")
+#: keys of a space that set other hyperparameters: rollout -> n_envs, n_steps; minibatches -> batch_size
+DERIVED_KEYS = ("rollout", "minibatches")
+
+
+def _is_spec(value: Any) -> bool:
+    return isinstance(value, Mapping) and len(value) == 1 and next(iter(value)) in DISTRIBUTIONS
+
+
+def _merge_space(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
+    """Like :func:`merge`, but a distribution replaces the one it overrides whole."""
+    out = dict(base)
+    for key, value in override.items():
+        if isinstance(value, Mapping) and not _is_spec(value) and isinstance(out.get(key), Mapping) \
+                and not _is_spec(out[key]):
+            out[key] = _merge_space(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def _read_space(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, dict[str, Any]]:
+    if path in seen:
+        raise ExperimentError(f"{path}: circular 'inherit'")
+    if not path.is_file():
+        known = ", ".join(sorted(p.stem for p in SEARCH_DIR.glob("*.yml")))
+        raise ExperimentError(f"search space {path} not found (in {SEARCH_DIR}: {known})")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ExperimentError(f"{path}: invalid YAML ({exc.__class__.__name__})") from None
+    if not isinstance(data, dict):
+        raise ExperimentError(f"{path}: expected a mapping of sections")
+    parent = data.pop("inherit", None)
+    sections = _read_space(path.parent / f"{parent}.yml", (*seen, path)) if parent else {}
+    for name, section in data.items():
+        if not isinstance(section or {}, dict):
+            raise ExperimentError(f"{path}: section {name!r} must be a mapping")
+        sections[name] = _merge_space(sections.get(name, {}), _coerce(section or {}))
+    return sections
+
+
+def _check_spec(key: str, spec: Mapping[str, Any], where: Path) -> None:
+    (kind, args), = spec.items()
+    if kind == "choice":
+        ok = isinstance(args, list) and args and all(isinstance(v, (bool, int, float, str)) for v in args)
+        if not ok:
+            raise ExperimentError(f"{where}: {key}: choice needs a list of numbers or strings, got {args!r}")
+        return
+    if not (isinstance(args, list) and len(args) == 2 and all(isinstance(v, (int, float)) for v in args)
+            and args[0] < args[1]):
+        raise ExperimentError(f"{where}: {key}: {kind} needs [low, high] with low < high, got {args!r}")
+    if kind in ("loguniform", "logint") and args[0] <= 0:
+        raise ExperimentError(f"{where}: {key}: {kind} needs low > 0, got {args!r}")
+    if kind in ("int", "logint") and not all(isinstance(v, int) for v in args):
+        raise ExperimentError(f"{where}: {key}: {kind} needs integer bounds, got {args!r}")
+
+
+def leaves(space: Mapping[str, Any], prefix: str = "") -> list[tuple[str, Mapping[str, Any]]]:
+    """``(dotted key, distribution)`` of every distribution in ``space``: ``("policy_kwargs.score_scale", {...})``."""
+    out = []
+    for key, value in space.items():
+        if _is_spec(value):
+            out.append((prefix + key, value))
+        elif isinstance(value, Mapping):
+            out += leaves(value, f"{prefix}{key}.")
+        else:
+            raise ExperimentError(f"{prefix + key}: expected a distribution such as {{loguniform: [1e-5, 1e-3]}} "
+                                  f"(one of {', '.join(DISTRIBUTIONS)}), got {value!r}")
+    return out
+
+
+def parse_rollout(text: Any) -> tuple[int, int]:
+    """``"8x500"`` -> ``(n_envs, n_steps)``."""
+    try:
+        n_envs, n_steps = (int(v) for v in str(text).lower().split("x"))
+    except ValueError:
+        raise ExperimentError(f"rollout must read <n_envs>x<n_steps>, e.g. 8x500, got {text!r}") from None
+    return n_envs, n_steps
+
+
+def load_space(algo: str, env: str, path: str | Path | None = None) -> dict[str, Any]:
+    """The ``default`` section of the space file merged with the ``<env>`` section (distributions, nested).
+
+    :param path: another file with the same layout (default: ``hyperparams/search/<algo>.yml``)
+    """
+    get_algo(algo)
+    path = Path(path) if path else SEARCH_DIR / f"{algo}.yml"
+    sections = _read_space(path)
+    space = _merge_space(sections.get("default", {}), sections.get(env, {}))
+    found = leaves(space)
+    if not found:
+        raise ExperimentError(f"{path}: the search space for {algo} on {env} is empty")
+    for key, spec in found:
+        _check_spec(key, spec, path)
+    for key in ("rollout", "minibatches"):
+        if key in space and "choice" not in space[key]:
+            raise ExperimentError(f"{path}: {key} must be a choice (so that every rollout splits evenly)")
+    for value in space.get("rollout", {}).get("choice", []):
+        parse_rollout(value)
+    return space
+
+
+def fix_keys(space: Mapping[str, Any], fixed: Mapping[str, Any]) -> dict[str, Any]:
+    """Take the keys that ``--hyperparams`` fixes out of the space (a fixed n_envs / n_steps fixes
+    ``rollout``, a fixed batch_size ``minibatches``)."""
+    drop = set(fixed) | ({"rollout"} if {"n_envs", "n_steps"} & set(fixed) else set()) \
+        | ({"minibatches"} if "batch_size" in fixed else set())
+    out = {}
+    for key, value in space.items():
+        if key == "policy_kwargs" and isinstance(fixed.get(key), Mapping):
+            value = {k: v for k, v in value.items() if k not in fixed[key]}
+            if value:
+                out[key] = value
+        elif key not in drop:
+            out[key] = value
+    return out
+
+
+def to_domains(space: Mapping[str, Any]) -> dict[str, Any]:
+    """Nested dict of Ray Tune domains (``tune.loguniform`` ...), as ``param_space`` takes them."""
+    from ray import tune
+
+    out: dict[str, Any] = {}
+    for key, value in space.items():
+        if not _is_spec(value):
+            out[key] = to_domains(value)
+            continue
+        (kind, args), = value.items()
+        out[key] = {"loguniform": lambda a: tune.loguniform(*a), "uniform": lambda a: tune.uniform(*a),
+                    "int": lambda a: tune.randint(a[0], a[1] + 1), "logint": lambda a: tune.lograndint(a[0], a[1] + 1),
+                    "choice": tune.choice}[kind](args)
+    return out
+
+
+def to_hyperparams(sampled: Mapping[str, Any], base: Mapping[str, Any]) -> dict[str, Any]:
+    """Sampled values -> hyperparameter overrides (``rollout`` and ``minibatches`` resolved).
+
+    :param sampled: one point of the space (nested like it)
+    :param base: the resolved hyperparameters the overrides go on (for n_envs / n_steps when the
+        space has no ``rollout``)
+    """
+    out = {k: v for k, v in sampled.items() if k not in DERIVED_KEYS}
+    if "rollout" in sampled:
+        out["n_envs"], out["n_steps"] = parse_rollout(sampled["rollout"])
+    if "minibatches" in sampled:
+        size = int(out.get("n_envs", base.get("n_envs", 1))) * int(out.get("n_steps", base.get("n_steps", 2048)))
+        out["batch_size"] = max(size // int(sampled["minibatches"]), 2)
+    return out
+
+
+def check_space(algo: str, space: Mapping[str, Any], base: Mapping[str, Any], where: str) -> None:
+    """Every key is one ``algo`` accepts, and every (rollout, minibatches) pair splits evenly."""
+    point: dict[str, Any] = {}
+    for key, spec in leaves(space):
+        (kind, args), = spec.items()
+        parts = key.split(".")
+        holder = point
+        for part in parts[:-1]:
+            holder = holder.setdefault(part, {})
+        holder[parts[-1]] = args[0]
+    try:
+        validate_hyperparams(algo, merge(base, to_hyperparams(point, base)))
+    except ExperimentError as exc:
+        raise ExperimentError(f"{where}: {exc}") from None
+    rollouts = space.get("rollout", {}).get("choice") or [f"{base.get('n_envs', 1)}x{base.get('n_steps', 2048)}"]
+    for rollout, minibatches in itertools.product(rollouts, space.get("minibatches", {}).get("choice", [1])):
+        n_envs, n_steps = parse_rollout(rollout)
+        if (n_envs * n_steps) % int(minibatches) or n_envs * n_steps // int(minibatches) < 2:
+            raise ExperimentError(f"{where}: rollout {rollout} does not split into {minibatches} minibatches")

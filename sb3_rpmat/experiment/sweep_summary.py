@@ -1,0 +1,167 @@
+"""What a sweep leaves in its folder: the summary table and, for a search, the best configuration.
+
+``summary.md`` / ``summary.csv``: one row per trial (config, status, final return = its last
+evaluation, env-steps/s, wall time, run folder). ``best.yml``: the best finished trial's
+resolved hyperparameters (its ``config.yml``) as a section that ``train.py -conf`` reads; the
+same result as ``--hyperparams`` pairs is in the file's header and in :attr:`Best.command`.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import shlex
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+from ray.tune import Result, ResultGrid
+
+from sb3_rpmat.experiment.sweep_trial import STATE_FILE, format_pairs
+
+
+@dataclass
+class Row:
+    """One trial of the summary."""
+
+    trial: str
+    config: str
+    status: str
+    timesteps: int | None
+    final_return: float | None
+    steps_per_s: float | None
+    wall_s: float | None
+    run_dir: str | None
+
+
+def _flat(values: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in values.items():
+        if isinstance(value, Mapping):
+            out |= _flat(value, f"{prefix}{key}.")
+        else:
+            out[prefix + key] = value
+    return out
+
+
+def trial_name(config: Mapping[str, Any], trial_id: str) -> str:
+    """``rpmat_order_game_s0_00003``: algo, env, seed and the trial's number."""
+    return f"{config.get('algo')}_{config.get('env')}_s{config.get('seed')}_{trial_id.rsplit('_', 1)[-1]}"
+
+
+def describe(config: Mapping[str, Any]) -> str:
+    """``algo env seed`` and, in a search, the sampled values: ``rpmat order_game seed 0 learning_rate=3.1e-04``."""
+    words = [str(config.get("algo")), str(config.get("env")), f"seed {config.get('seed')}"]
+    for key, value in _flat(config.get("hp") or {}).items():
+        words.append(f"{key}={value:.3g}" if isinstance(value, float) else f"{key}={value}")
+    return " ".join(words)
+
+
+def _status(result: Result, interrupted: bool) -> str:
+    metrics = result.metrics or {}
+    if result.error is not None:
+        return "error"
+    if metrics.get("finished"):
+        return "finished"
+    return ("interrupted" if interrupted else "stopped early") if metrics else "not run"
+
+
+def results_of(grid: ResultGrid) -> list[Result]:
+    """The grid's results as a list (a ResultGrid is indexed, not iterable by type)."""
+    return [grid[i] for i in range(len(grid))]
+
+
+def rows(results: Iterable[Result], interrupted: bool = False) -> list[Row]:
+    """The summary rows, in trial order; ``interrupted``: the sweep was stopped (unfinished trials go on later)."""
+    out = []
+    for result in results:
+        metrics = result.metrics or {}
+        ret = metrics.get("eval_return")
+        out.append(Row(
+            trial=trial_name(result.config or {}, str(metrics.get("trial_id") or Path(result.path).name)),
+            config=describe(result.config or {}),
+            status=_status(result, interrupted), timesteps=metrics.get("timesteps"),
+            final_return=float(ret) if ret is not None and math.isfinite(ret) else None,
+            steps_per_s=metrics.get("env_steps_per_s"), wall_s=metrics.get("wall_s"), run_dir=metrics.get("run_dir"),
+        ))
+    return sorted(out, key=lambda r: r.trial.rsplit("_", 1)[-1])  # trial order
+
+
+def _fmt(value: float | int | None, spec: str) -> str:
+    return "–" if value is None else format(value, spec)
+
+
+def markdown(table: Sequence[Row]) -> str:
+    lines = ["| trial | config | status | steps | final return | env-steps/s | wall time (s) | run folder |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in table:
+        lines.append(f"| {r.trial} | {r.config} | {r.status} | {_fmt(r.timesteps, 'd')} "
+                     f"| {_fmt(r.final_return, '.3f')} | {_fmt(r.steps_per_s, '.0f')} | {_fmt(r.wall_s, '.1f')} "
+                     f"| {r.run_dir or '–'} |")
+    return "\n".join(lines) + "\n"
+
+
+def write(table: Sequence[Row], folder: Path) -> Path:
+    """``summary.md`` and ``summary.csv`` in ``folder``; returns the markdown file."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "summary.md").write_text(markdown(table))
+    with open(folder / "summary.csv", "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["trial", "config", "status", "timesteps", "final_return", "env_steps_per_s", "wall_s",
+                         "run_dir"])
+        for r in table:
+            writer.writerow([r.trial, r.config, r.status, r.timesteps, r.final_return, r.steps_per_s, r.wall_s,
+                             r.run_dir])
+    return folder / "summary.md"
+
+
+@dataclass
+class Best:
+    """The best finished trial of a search."""
+
+    path: Path  # best.yml
+    trial: str
+    final_return: float
+    config: dict[str, Any]  # the trial's config.yml
+    command: list[str]  # train.py arguments that reproduce it with --hyperparams
+
+
+def _trial_config(result: Result, metrics: Mapping[str, Any]) -> dict[str, Any]:
+    """The trial's ``config.yml``, from its last Tune checkpoint (else from its run folder)."""
+    if result.checkpoint is not None:
+        with result.checkpoint.as_directory() as folder:
+            return yaml.safe_load((Path(folder) / "config.yml").read_text())
+    run_dir = Path(metrics["run_dir"])
+    assert (run_dir / STATE_FILE).is_file()
+    return yaml.safe_load((run_dir / "config.yml").read_text())
+
+
+def write_best(results: Iterable[Result], folder: Path, sweep: str) -> Best | None:
+    """``best.yml``: the best finished trial's hyperparameters as a ``<env>:`` section (``None``: none finished)."""
+    done = [(r, r.metrics) for r in results if r.error is None and r.metrics and r.metrics.get("finished")
+            and r.metrics.get("eval_return") is not None and math.isfinite(r.metrics["eval_return"])]
+    if not done:
+        return None
+    best, metrics = max(done, key=lambda rm: rm[1]["eval_return"])
+    config = _trial_config(best, metrics)
+    hp = dict(config["hyperparams"])
+    if config.get("env_kwargs"):
+        hp["env_kwargs"] = config["env_kwargs"]
+    algo, env, seed = config["algo"], config["env"], config["seed"]
+    path = folder / "best.yml"
+    command = ["--algo", algo, "--env", env, "--seed", str(seed), "--hyperparams", *format_pairs(config["hyperparams"])]
+    if config.get("env_kwargs"):
+        command += ["--env-kwargs", *format_pairs(config["env_kwargs"])]
+    header = [
+        f"# Best trial of the search {sweep}: {metrics['trial_id']}, final return "
+        f"{metrics['eval_return']:.4g} at {metrics.get('timesteps')} steps, run folder "
+        f"{metrics.get('run_dir')}.",
+        "# Its resolved hyperparameters (config.yml) as a section of a hyperparameter file:",
+        f"#   python train.py --algo {algo} --env {env} --seed {seed} -conf {path}",
+        "# or, the same with --hyperparams:",
+        "#   " + shlex.join(["python", "train.py", *command]),
+    ]
+    path.write_text("\n".join(header) + "\n" + yaml.safe_dump({env: hp}, sort_keys=False))
+    return Best(path, str(metrics["trial_id"]), float(metrics["eval_return"]), config, command)
