@@ -74,11 +74,12 @@ def test_reveal_first_needs_role_history_and_a_learned_order():
     # (with 2 agents, "non-leader first" does, and so do symbol-dependent codes), so the
     # leader-first rate is reported, not asserted; the counterfactual test is asserted instead.
     assert rpmat.order_follows_leader is not None and rpmat.order_follows_leader >= 0.75
-    assert pmat.order_follows_leader == 0.0  # scores from the current observation only
     assert rpmat.reward >= MEMORYLESS_FIRST + 0.1
     assert rpmat.reward >= max(pmat.reward, mat.reward) + 0.08
-    # without a history, no order can do much better than memoryless play
-    assert max(pmat.reward, mat.reward) <= MEMORYLESS_FIRST + 0.06
+    # Without a history the baselines learn what memoryless play can get (step 0 right through the
+    # flag, order-blind play after it: 0.72) and no more; order-blind play all along would be 0.625.
+    for baseline in (pmat, mat):
+        assert MEMORYLESS_FIRST - 0.04 <= baseline.reward <= MEMORYLESS_FIRST + 0.06
 
 
 @pytest.mark.parametrize("preset", TRANSFORMER_PRESETS)
@@ -87,9 +88,11 @@ def test_reveal_always_every_mat_style_preset_beats_order_blind(preset):
     assert score.reward >= ORDER_BLIND + 0.15
 
 
-def test_reveal_always_mappo_cannot_beat_order_blind():
+def test_reveal_always_mappo_reaches_but_cannot_beat_order_blind():
     score = train_and_score("mappo", "always", 40_000)
-    assert score.reward <= ORDER_BLIND + 0.05  # a decentralized actor has no way to the target
+    # it learns the order-blind optimum (the leader plays its symbol; random play gets 0.25) and no
+    # more: a decentralized actor has no way to the leader's symbol
+    assert ORDER_BLIND - 0.04 <= score.reward <= ORDER_BLIND + 0.05
 
 
 def test_reveal_first_recurrent_role_memory_learns_it_too():
