@@ -4,7 +4,7 @@ PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 TORCH ?= torch==2.13.0
-PYTEST_ARGS ?= -m "not slow"
+PYTEST_ARGS ?= -m "not slow and not sweep"
 # every pip call of the install targets (the extras' scripts included) obeys the lock
 export PIP_CONSTRAINT := $(CURDIR)/constraints.txt
 
@@ -31,11 +31,11 @@ upgrade-check:  ## the quick suite on the newest versions setup.cfg allows (scra
 test: install  ## the default suite (minutes on 2 cores)
 	$(BIN)/python -m pytest -n 2 $(PYTEST_ARGS)
 
-slow: install  ## slow learning checks only (the sweep's timing checks run alone: sweep-check)
-	$(BIN)/python -m pytest -m slow -n 2 -rP --ignore=tests/test_sweep.py
+slow: install  ## slow learning checks only (the sweep tests run alone: sweep-check)
+	$(BIN)/python -m pytest -m "slow and not sweep" -n 2 -rP
 
-sweep-check: install  ## the sweep's slow checks (parallel speed-up, Ctrl-C), alone on the machine
-	$(BIN)/python -m pytest -p no:xdist -m slow -rs tests/test_sweep.py
+sweep-check: install  ## the Ray Tune sweep tests (grid speed-up, resume, search, Ctrl-C), alone on the machine
+	$(BIN)/python -m pytest -p no:xdist -m sweep -rs tests/test_sweep.py
 
 test-all: install
 	$(BIN)/python -m pytest -n 2

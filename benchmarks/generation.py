@@ -1,10 +1,10 @@
 """Action generation: the policy's rollout forward with the KV cache vs MAT-style full-prefix recompute.
 
 One call is ``RPMATPolicy.act`` on a batch of joint observations: encoder, role vectors (read
-from the GRU states ``advance_history`` carries: the run of the window, or the recurrent state),
+from the GRU states ``advance_memory`` carries: the run of the window, or the recurrent state),
 RGCA scores, Plackett-Luce order and the autoregressive decoder (the MAT preset has a fixed order
-and no role encoder or scorer). The role GRU's own step happens in ``advance_history``, once
-per env step; the "rollout step" lines time ``advance_history`` + ``act`` in both modes too.
+and no role encoder or scorer). The role GRU's own step happens in ``advance_memory``, once
+per env step; the "rollout step" lines time ``advance_memory`` + ``act`` in both modes too.
 The two decoding modes of the same weights take turns in interleaved rounds
 (``cache``: the library's decoding, keys/values kept, one token per position; ``recompute``: the
 decoder rerun on the whole prefix at every position, as the official MAT does, from
@@ -37,6 +37,7 @@ from sb3_rpmat.common.kernels import native_kernels
 from sb3_rpmat.distributions import PlackettLuce
 from sb3_rpmat.policies import RPMATPolicy
 from sb3_rpmat.presets import get_spec
+from sb3_rpmat.role_memory import RoleMemory
 
 OBS_DIM, ACT_DIM, STATE_DIM = 40, 1, 105  # ant8x1
 MODES = ("cache", "recompute")
@@ -74,15 +75,13 @@ def build(algo: str, n: int, device: th.device, seed: int = 0) -> RPMATPolicy:
     return policy.to(device)
 
 
-def full_history(policy: RPMATPolicy, obs: dict[str, th.Tensor]) -> tuple[th.Tensor | None, th.Tensor | None]:
-    """A window of ``history_len`` steps, all of the current episode (the steady state of a rollout)."""
-    if not policy.uses_history:
-        return None, None
-    history = length = None
+def full_history(policy: RPMATPolicy, obs: dict[str, th.Tensor]) -> RoleMemory | None:
+    """A role memory of ``history_len`` steps, all of the current episode (the steady state of a rollout)."""
+    memory = None
     for t in range(policy.history_len):
         starts = th.full((obs["obs"].shape[0],), t == 0, device=obs["obs"].device)
-        history, length = policy.advance_history(history, length, obs["obs"], starts)
-    return history, length
+        memory = policy.advance_memory(memory, obs["obs"], starts)
+    return memory
 
 
 def decoding(policy: RPMATPolicy, mode: str) -> contextlib.AbstractContextManager:
@@ -97,43 +96,42 @@ def generate(policy: RPMATPolicy, mode: str, o_hat: th.Tensor, order: th.Tensor,
     return policy.decoder.generate(o_hat, order, mask)
 
 
-def act_fn(policy: RPMATPolicy, mode: str, obs, history, length, device: th.device):
+def act_fn(policy: RPMATPolicy, mode: str, obs, memory, device: th.device):
     def run() -> None:
         with decoding(policy, mode):
-            policy.act(obs, history, length)
+            policy.act(obs, memory)
         synchronize(device)
 
     return run
 
 
-def step_fn(policy: RPMATPolicy, mode: str, obs, history, length, device: th.device):
-    """A whole rollout step of the policy: ``advance_history`` (the role GRU's step) + ``act``."""
+def step_fn(policy: RPMATPolicy, mode: str, obs, memory, device: th.device):
+    """A whole rollout step of the policy: ``advance_memory`` (the role GRU's step) + ``act``."""
     starts = th.zeros(obs["obs"].shape[0], dtype=th.bool, device=obs["obs"].device)
 
     def run() -> None:
         with decoding(policy, mode):
-            hist, lens = policy.advance_history(history, length, obs["obs"], starts)
-            policy.act(obs, hist, lens)
+            policy.act(obs, policy.advance_memory(memory, obs["obs"], starts))
         synchronize(device)
 
     return run
 
 
-def agreement(policy: RPMATPolicy, obs, history, length) -> float:
+def agreement(policy: RPMATPolicy, obs, memory) -> float:
     """Largest difference between the two modes' log-probs (same seed: same order and noise)."""
     outs = []
     for mode in MODES:
         th.manual_seed(123)
         with decoding(policy, mode):
-            outs.append(policy.act(obs, history, length))
+            outs.append(policy.act(obs, memory))
     return max(float((outs[0].agent_log_probs - outs[1].agent_log_probs).abs().max()),
                float((outs[0].actions - outs[1].actions).abs().max()))
 
 
-def parts(policy: RPMATPolicy, obs, history, length, device: th.device, rounds: int) -> dict[str, float]:
+def parts(policy: RPMATPolicy, obs, memory, device: th.device, rounds: int) -> dict[str, float]:
     """Median ms of the pieces of one RPMAT ``act`` call (where the time goes), with the kernels ``act`` uses."""
     with th.no_grad(), native_kernels():
-        o_hat, _, g, _, _, scores = policy._encode(obs, history, length, None, True)
+        o_hat, _, g, _, _, scores = policy._encode(obs, memory, None, True)
         order = PlackettLuce(scores).sample() if scores is not None else None
         if order is None:
             order = th.arange(policy.n_agents, device=device).expand(o_hat.shape[0], -1)
@@ -148,10 +146,10 @@ def parts(policy: RPMATPolicy, obs, history, length, device: th.device, rounds: 
 
         variants = {
             "encoder": sync(lambda: policy.encoder(obs["obs"])),
-            "roles+scores": sync(lambda: policy._encode(obs, history, length, None, True, incremental=True)),
+            "roles+scores": sync(lambda: policy._encode(obs, memory, None, True)),
             "decoder cache": sync(lambda: generate(policy, "cache", o_hat, order, mask)),
             "decoder recompute": sync(lambda: generate(policy, "recompute", o_hat, order, mask)),
-            "act cache": act_fn(policy, "cache", obs, history, length, device),
+            "act cache": act_fn(policy, "cache", obs, memory, device),
             "fold": sync(lambda: policy.decoder.incremental(o_hat.shape[0], o_hat.shape[1], o_hat)),
         }
         with policy.decoder.fixed_weights():
@@ -164,7 +162,7 @@ def parts(policy: RPMATPolicy, obs, history, length, device: th.device, rounds: 
 
 
 def memory_comparison(agents: list[int], device: th.device, rounds: int) -> list[dict[str, Any]]:
-    """RPMAT's rollout step (``advance_history`` + cached ``act``, batch 8) with the window vs the
+    """RPMAT's rollout step (``advance_memory`` + cached ``act``, batch 8) with the window vs the
     recurrent role memory, interleaved; ratio = recurrent time / window time."""
     rows = []
     for n in agents:
@@ -172,15 +170,15 @@ def memory_comparison(agents: list[int], device: th.device, rounds: int) -> list
         for algo in ("rpmat", "rpmat_recurrent"):
             policy = build(algo, n, device)
             obs = observations(n, 8, device)
-            history, length = full_history(policy, obs)
+            memory = full_history(policy, obs)
             starts = th.zeros(8, dtype=th.bool, device=device)
-            setups[algo] = (policy, obs, history, length, starts)
+            setups[algo] = (policy, obs, memory, starts)
 
             def run(setup=setups[algo]) -> None:
-                policy, obs, history, length, starts = setup
+                policy, obs, memory, starts = setup
                 with th.no_grad():
-                    hist, lens = policy.advance_history(history, length, obs["obs"], starts)
-                policy.act(obs, hist, lens)
+                    advanced = policy.advance_memory(memory, obs["obs"], starts)
+                policy.act(obs, advanced)
                 synchronize(device)
 
             variants[algo] = run
@@ -228,17 +226,17 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
     for algo, n, batch in cases:
         policy = build(algo, n, device)
         obs = observations(n, batch, device)
-        history, length = full_history(policy, obs)
-        diffs[f"{algo}/n={n}/batch={batch}"] = agreement(policy, obs, history, length)
+        memory = full_history(policy, obs)
+        diffs[f"{algo}/n={n}/batch={batch}"] = agreement(policy, obs, memory)
         calls = max(1, int(round(8 * 8 / (n * batch) * 4)))  # a few calls per sample at the small sizes
         with policy.decoder.fixed_weights():  # as in a rollout: the cached mode folds its weights once
-            times = interleaved({m: act_fn(policy, m, obs, history, length, device) for m in MODES}, rounds, calls)
+            times = interleaved({m: act_fn(policy, m, obs, memory, device) for m in MODES}, rounds, calls)
         for mode in MODES:
             samples[(algo, n, batch, mode)] = times[mode]
         if algo in ("rpmat", "rpmat_recurrent") and batch == 8:
-            breakdown[f"{algo} n={n}"] = parts(policy, obs, history, length, device, max(3, rounds // 2))
+            breakdown[f"{algo} n={n}"] = parts(policy, obs, memory, device, max(3, rounds // 2))
             with policy.decoder.fixed_weights():
-                step_times = interleaved({m: step_fn(policy, m, obs, history, length, device) for m in MODES},
+                step_times = interleaved({m: step_fn(policy, m, obs, memory, device) for m in MODES},
                                          rounds, calls)
             step_ratios[f"{algo} n={n}"] = {
                 "cache ms": float(np.median(step_times["cache"])) * 1e3,
@@ -268,7 +266,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
         print(f"  RPMAT act() split, batch 8, {key} (ms): " + ", ".join(f"{p} {v:.2f}" for p, v in d.items())
               + f"; decoder alone cache/recompute {d['decoder cache'] / d['decoder recompute']:.3f}")
     for key, d in step_ratios.items():
-        print(f"  rollout step (advance_history + act), batch 8, {key}: cache {d['cache ms']:.2f} ms, recompute "
+        print(f"  rollout step (advance_memory + act), batch 8, {key}: cache {d['cache ms']:.2f} ms, recompute "
               f"{d['recompute ms']:.2f} ms, ratio {d['ratio']:.3f}")
     print(f"  cache vs recompute max |difference| (log-probs, actions): {max(diffs.values()):.2e}")
     ops = {f"n={n}": ops_per_position(n, 8, device) for n in args.agents}
@@ -279,7 +277,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
     if {"rpmat", "rpmat_recurrent"} <= set(args.algos):
         memory = memory_comparison(args.agents, device, rounds)
         for row in memory:
-            print(f"  role memory, rollout step (advance_history + act), n={row['n_agents']}, batch 8: window "
+            print(f"  role memory, rollout step (advance_memory + act), n={row['n_agents']}, batch 8: window "
                   f"{row['window ms']:.2f} ms, recurrent {row['recurrent ms']:.2f} ms, "
                   f"recurrent / window {row['recurrent / window']:.3f}")
     targets = []

@@ -3,7 +3,7 @@
 Both algorithms collect one rollout on ant8x1 (``DummyVecEnv``); the buffer's numpy arrays are
 then summed field by field (``RPMATRolloutBuffer`` vs SB3's ``DictRolloutBuffer`` under plain PPO
 + MAPPOPolicy). "During update" is the same after ``get()`` has flattened the arrays (RPMAT then
-also holds the role-encoder window source: the prefix plus the stored observations).
+also holds the window memory's source: the prefix plus the stored observations).
 
 Per-step objects: the Python objects reachable from the buffer (a numpy array counts as one)
 are counted after rollouts of ``n_steps`` and ``2 * n_steps`` steps; a buffer that keeps
@@ -35,7 +35,10 @@ LEAVES = (np.ndarray, th.Tensor, spaces.Space, th.device, str, bytes, int, float
 
 
 def arrays(buffer: Any) -> dict[str, np.ndarray]:
-    """Every numpy array the buffer holds, by field name (observation keys as ``obs/<key>``)."""
+    """Every numpy array the buffer holds, by field name (observation keys as ``obs/<key>``; RPMAT's
+    buffer lists its own, the role memory's store included)."""
+    if hasattr(buffer, "arrays"):
+        return dict(buffer.arrays())
     out = {name: v for name, v in vars(buffer).items() if isinstance(v, np.ndarray)}
     out.update({f"obs/{k}": v for k, v in buffer.observations.items()})
     return out
@@ -82,7 +85,7 @@ def measure(algo: str, args: argparse.Namespace, device: th.device) -> dict[str,
         rollout()
     growth = tracemalloc.get_traced_memory()[0] - before
     tracemalloc.stop()
-    next(buffer.get(args.n_steps))  # flattens in place (RPMAT: builds the window source)
+    next(buffer.get(args.n_steps))  # flattens in place (RPMAT's window memory: builds the window source)
     during = sum(v.nbytes for v in arrays(buffer).values()) / steps
     long_model, _ = collect(algo, args.n_envs, 2 * args.n_steps, args.seed, device)
     objects_long = reachable_objects(long_model.rollout_buffer)

@@ -1,6 +1,6 @@
 """Minibatch size: one update (loss forward, backward, grad clip, Adam step) at several minibatch sizes.
 
-rpmat, mat and mappo at ant8x1's sizes (n = 8 agents, obs 40, n_embd 64, 1 block, 1 head).
+rpmat, rpmat_recurrent, mat and mappo at ant8x1's sizes (n = 8 agents, obs 40, n_embd 64, 1 block, 1 head).
 Each model collects one rollout as large as the largest minibatch (8 envs x 500 steps = 4000
 joint env steps of ant8x1 in a ``DummyVecEnv``) and trains on it once, untimed; then every
 (algorithm, size) pair takes turns in interleaved rounds, each timing one minibatch update drawn
@@ -12,11 +12,14 @@ Columns: ``batch`` = samples (joint env steps) per minibatch; ``ms/call`` = one 
 same size; ``ms / 100 samples`` = the per-sample cost; ``epoch s`` = one epoch over a
 4000-sample rollout at that size (time x 4000 / size); ``vs 100`` = the per-sample cost relative
 to minibatches of 100 (MAT's MA-MuJoCo setting: 40 envs x 100 steps in 40 minibatches).
+With the recurrent role memory a minibatch is shuffled chunks of ``history_len`` consecutive
+steps (one GRU pass per chunk); with the window every sample reruns the GRU over its window.
 
     python benchmarks/minibatch.py              # 100 / 400 / 1000 / 4000 samples; ~2 min
     python benchmarks/minibatch.py --quick      # 2 rounds
 
-Writes ``benchmarks/results/minibatch.json`` (``--clock cpu``: ``minibatch_cpu.json``).
+Writes ``benchmarks/results/minibatch.json`` (``--clock cpu``: ``minibatch_cpu.json``). Target
+(role memory issue): an rpmat_recurrent minibatch of 100 in <= 1.3x the mat preset's time.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from typing import Any
 
 import numpy as np
 import torch as th
-from common import CLOCKS, interleaved, median_ratio, parser, print_table, setup, write_json
+from common import CLOCKS, check, interleaved, median_ratio, parser, print_table, setup, write_json
 from stable_baselines3.common.vec_env import DummyVecEnv
 from training import minibatch_update
 
@@ -80,7 +83,16 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
           f"ratio = time / {base}'s at the same size; env-steps/s = samples per second of update; "
           f"epoch s = one epoch over {rollout} samples")
     print_table(rows, extra=("ms / 100 samples", "epoch s", f"vs {smallest}"))
-    payload = {"args": vars(args), "rows": rows,
+    targets = []
+    if "mat" in models:
+        for algo in ("rpmat", "rpmat_recurrent"):
+            if algo in models:
+                ratio = median_ratio(times[(algo, smallest)], times[("mat", smallest)])
+                if algo == "rpmat_recurrent":
+                    targets.append(check(f"{algo} / mat, minibatch of {smallest}", ratio, 1.3))
+                else:
+                    print(f"  {algo} / mat, minibatch of {smallest}: {ratio:.3f}")
+    payload = {"args": vars(args), "rows": rows, "targets": targets,
                "seconds": {f"{algo}/{size}": t.tolist() for (algo, size), t in times.items()}}
     write_json("minibatch" if args.clock == "wall" else f"minibatch_{args.clock}", args, payload)
     return payload
@@ -89,7 +101,8 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
 if __name__ == "__main__":
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--env", default="ant8x1", help="registered env (envs.list_envs())")
-    p.add_argument("--algos", nargs="+", default=["rpmat", "mat", "mappo"], help="presets; the ratio is against mappo")
+    p.add_argument("--algos", nargs="+", default=["rpmat", "rpmat_recurrent", "mat", "mappo"],
+                   help="presets; the ratio is against mappo")
     p.add_argument("--sizes", nargs="+", type=int, default=[100, 400, 1000, 4000], help="samples per minibatch")
     p.add_argument("--n-envs", type=int, default=8, help="DummyVecEnv size (the rollout is max(sizes) samples)")
     p.add_argument("--rounds", type=int, default=7, help="interleaved rounds (medians over them)")

@@ -155,10 +155,10 @@ def acting_group(mat, args: argparse.Namespace, device: th.device, stack: contex
     variants = {"official MAT": official(), "official MAT, oneDNN off": official(native_kernels)}
     for algo, mode in (("mat", "cache"), ("mat", "recompute"), ("rpmat", "cache")):
         ours = build(algo, n, device, args.seed)
-        history, length = full_history(ours, obs_t)
+        memory = full_history(ours, obs_t)
         stack.enter_context(ours.decoder.fixed_weights())  # as in a rollout: the cache folds the weights once
         variants[f"ours: {algo}" + (" recompute" if mode == "recompute" else "")] = act_fn(
-            ours, mode, obs_t, history, length, device)
+            ours, mode, obs_t, memory, device)
     return variants
 
 

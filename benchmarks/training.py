@@ -125,7 +125,7 @@ def rpmat_minibatch_parts(model) -> dict[str, Callable[[], None]]:
     obs = batch.observations
     with th.no_grad():
         o_hat, _ = policy.encoder(obs["obs"])
-        g, _, _ = policy._role_vectors(obs, batch.history, batch.history_length, batch.role_noise, False)
+        g, _, _ = policy._role_vectors(obs, batch.role_memory, batch.role_noise, False)
     o_hat = o_hat.requires_grad_()
 
     def backward(fn: Callable[[], th.Tensor]) -> Callable[[], None]:
@@ -139,7 +139,7 @@ def rpmat_minibatch_parts(model) -> dict[str, Callable[[], None]]:
     return {
         "encoder": backward(lambda: policy.encoder(obs["obs"])[0]),
         "role encoder": backward(
-            lambda: policy._role_vectors(obs, batch.history, batch.history_length, batch.role_noise, False)[0]),
+            lambda: policy._role_vectors(obs, batch.role_memory, batch.role_noise, False)[0]),
         "RGCA": backward(lambda: policy.scorer(g, o_hat)),
         "decoder (teacher-forced)": backward(
             lambda: policy.decoder.evaluate(o_hat, batch.orders, batch.actions, obs["action_mask"])[0]),

@@ -8,14 +8,11 @@ storage and flattening) with the fields the order and the role encoder need:
   per-agent GAE gives ``agent_advantages`` / ``agent_returns`` (MAT's "GAE per agent on the
   replicated team reward");
 * ``role_noise`` ``(T, E, n, d)``: the Gumbel noise (or random roles) of the role sample;
-* ``history_length`` ``(T, E)`` and ``history_prefix`` ``(E, H-1, n, obs_dim)``: the role encoder's
-  observation window is rebuilt from the stored ``obs`` plus the ``H - 1`` observations that
-  preceded the rollout, so no window is stored per step;
-* ``role_state`` ``(T, E, n, hidden)`` when the role encoder carries its GRU state
-  (``role_memory="recurrent"``): the state each step started from. Its windows are rebuilt from
-  this rollout's steps only (``history_length`` is cut at the rollout's first step) and carry
-  the states beside the observations, so training can rerun the GRU from the state stored before
-  the window's first step.
+* ``role_store``: the role memory's part (:mod:`sb3_rpmat.role_memory`): with the window memory
+  each step's window length (the windows are rebuilt from the stored ``obs``), with the
+  recurrent memory the GRU state each step started from. The store also decides the order
+  minibatches are cut from: shuffled samples for the window, shuffled chunks of consecutive
+  steps of one env for the recurrent memory, and builds each minibatch's ``role_memory``.
 
 Everything lives in preallocated numpy arrays; there are no per-step Python objects.
 """
@@ -32,6 +29,7 @@ from stable_baselines3.common.buffers import DictRolloutBuffer
 from stable_baselines3.common.type_aliases import TensorDict
 
 from sb3_rpmat.common.spaces import space_shape
+from sb3_rpmat.role_memory import RoleBatch, RoleMemory, RoleStore, make_store
 
 
 class RPMATRolloutSamples(NamedTuple):
@@ -44,16 +42,26 @@ class RPMATRolloutSamples(NamedTuple):
     orders: th.Tensor  # (B, n) long
     old_order_log_probs: th.Tensor  # (B,)
     role_noise: th.Tensor | None  # (B, n, d)
-    history: th.Tensor | None  # (B, H, n, obs_dim), right-aligned; recurrent roles: (B, H, n, obs_dim + hidden)
-    history_length: th.Tensor | None  # (B,)
+    role_memory: RoleBatch | None  # the role encoder's input: WindowBatch or ChunkBatch
+
+    @property
+    def history(self) -> RoleBatch | None:
+        """Former name of :attr:`role_memory` (``policy.evaluate(..., batch.history, batch.history_length, ...)``)."""
+        return self.role_memory
+
+    @property
+    def history_length(self) -> None:
+        """Former field: the lengths now live in :attr:`role_memory`."""
+        return None
 
 
 class RPMATRolloutBuffer(DictRolloutBuffer):
-    """Rollout buffer with per-agent PPO fields, the sampled order and the role-history window.
+    """Rollout buffer with per-agent PPO fields, the sampled order and the role memory's record.
 
-    :param history_len: role-encoder window ``H`` (0 when the policy has no role encoder)
+    :param role_memory: the policy's role memory (``"window"``, ``"recurrent"``; ``None``: no role encoder)
+    :param history_len: the window ``H``, or the recurrent memory's training chunk length
+    :param role_hidden: the role GRU's state size
     :param role_dim: per-agent size of the stored role noise (0 when there is none)
-    :param role_state_dim: per-agent size of the stored role-encoder state (0: none, e.g. a window)
     """
 
     def __init__(
@@ -65,14 +73,14 @@ class RPMATRolloutBuffer(DictRolloutBuffer):
         gae_lambda: float = 1.0,
         gamma: float = 0.99,
         n_envs: int = 1,
-        history_len: int = 0,
+        role_memory: str | None = None,
+        history_len: int = 1,
+        role_hidden: int = 0,
         role_dim: int = 0,
-        role_state_dim: int = 0,
     ) -> None:
         self.n_agents, self.agent_obs_dim = space_shape(observation_space["obs"])
-        self.history_len = history_len
+        self.role_memory, self.history_len, self.role_hidden = role_memory, history_len, role_hidden
         self.role_dim = role_dim
-        self.role_state_dim = role_state_dim
         self.discrete = isinstance(action_space, spaces.MultiDiscrete)
         super().__init__(buffer_size, observation_space, action_space, device, gae_lambda, gamma, n_envs)
 
@@ -87,21 +95,28 @@ class RPMATRolloutBuffer(DictRolloutBuffer):
         self.orders = np.zeros(shape, dtype=np.int64)
         self.order_log_probs = np.zeros(shape[:2], dtype=np.float32)
         self.role_noise = np.zeros((*shape, self.role_dim), dtype=np.float32) if self.role_dim else None
-        self.history_length = np.zeros(shape[:2], dtype=np.int64)
-        state_dim = self.role_state_dim
-        self.role_state = np.zeros((*shape, state_dim), dtype=np.float32) if state_dim else None
-        prefix_len = 0 if state_dim else max(self.history_len - 1, 0)  # carried states need no prefix
-        self.history_prefix = np.zeros((self.n_envs, prefix_len, self.n_agents, self.agent_obs_dim), dtype=np.float32)
+        self.role_store: RoleStore | None = None
+        if self.role_memory is not None:
+            self.role_store = make_store(self.role_memory, self.buffer_size, self.n_envs, self.n_agents,
+                                         self.agent_obs_dim, self.role_hidden, self.history_len)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Every numpy array the buffer holds, by name (observation keys as ``obs/<key>``, the role store's
+        as ``role_store/<name>``)."""
+        out = {name: v for name, v in vars(self).items() if isinstance(v, np.ndarray)}
+        out.update({f"obs/{key}": v for key, v in self.observations.items()})
+        if self.role_store is not None:
+            out.update({f"role_store/{k}": v for k, v in vars(self.role_store).items() if isinstance(v, np.ndarray)})
+        return out
 
     def nbytes_per_step(self) -> float:
         """Bytes of storage per stored env step (all arrays, the window prefix amortised)."""
-        arrays = [v for v in vars(self).values() if isinstance(v, np.ndarray)]
-        arrays += list(self.observations.values())
-        return sum(a.nbytes for a in arrays) / (self.buffer_size * self.n_envs)
+        return sum(a.nbytes for a in self.arrays().values()) / (self.buffer_size * self.n_envs)
 
-    def set_history_prefix(self, prefix: np.ndarray) -> None:
-        """The ``H - 1`` observations before the rollout's first step, ``(E, H-1, n, obs_dim)``."""
-        self.history_prefix[...] = prefix
+    def start_rollout(self, memory: RoleMemory | None) -> None:
+        """A rollout begins with the role memory ``memory`` (the window keeps the observations before it)."""
+        if self.role_store is not None and memory is not None:
+            self.role_store.start(memory)
 
     def add(  # type: ignore[override]
         self,
@@ -114,12 +129,12 @@ class RPMATRolloutBuffer(DictRolloutBuffer):
         order: th.Tensor,
         order_log_prob: th.Tensor,
         role_noise: th.Tensor | None,
-        history_length: th.Tensor | None,
-        role_state: th.Tensor | None = None,
+        role_memory: RoleMemory | None = None,
         envs: slice | None = None,
     ) -> None:
         """Store one step of ``n_envs`` transitions (tensors are the policy's ActOutput fields).
 
+        :param role_memory: the role memory the step acted with (of these envs)
         :param envs: store only these envs' part of the step (the arguments hold those envs
             only) and stay at this step; :meth:`end_step` moves on once every part is stored
         """
@@ -135,10 +150,8 @@ class RPMATRolloutBuffer(DictRolloutBuffer):
         self.order_log_probs[pos, part] = order_log_prob.cpu().numpy()
         if self.role_noise is not None and role_noise is not None:
             self.role_noise[pos, part] = role_noise.cpu().numpy()
-        if history_length is not None:
-            self.history_length[pos, part] = history_length.cpu().numpy()
-        if self.role_state is not None and role_state is not None:
-            self.role_state[pos, part] = role_state.cpu().numpy()
+        if self.role_store is not None and role_memory is not None:
+            self.role_store.add(pos, part, role_memory)
         if envs is None:
             self.end_step()
 
@@ -181,50 +194,36 @@ class RPMATRolloutBuffer(DictRolloutBuffer):
             self.agent_advantages = (self.agent_advantages - values.mean()) / (values.std() + 1e-8)
 
     def get(self, batch_size: int | None = None) -> Generator[RPMATRolloutSamples, None, None]:  # type: ignore[override]
+        """Minibatches of ``batch_size`` samples (joint env steps); the whole rollout with ``None``.
+
+        Without a role memory and with the window, the samples are shuffled; with the recurrent
+        memory, chunks of consecutive steps are (:meth:`RecurrentStore.sample_order`).
+        """
         assert self.full, "the rollout buffer must be full before sampling"
-        indices = np.random.permutation(self.buffer_size * self.n_envs)
         if not self.generator_ready:
-            # window source: for env e, [prefix_e ; obs[:, e]] laid out env-major
-            if self.history_len:
-                steps = np.swapaxes(self.observations["obs"], 0, 1)  # (E, T, n, d)
-                prefix = self.history_prefix
-                if self.role_state is not None:  # [obs ; state before the step]; the padding is never read
-                    steps = np.concatenate([steps, np.swapaxes(self.role_state, 0, 1)], axis=-1)
-                    prefix = np.zeros((self.n_envs, self.history_len - 1, *steps.shape[2:]), dtype=np.float32)
-                self._window_source = np.concatenate([prefix, steps], axis=1).reshape(
-                    -1, self.n_agents, steps.shape[-1]
-                )
+            if self.role_store is not None:
+                self.role_store.finish(self.observations["obs"])
             for key, obs in self.observations.items():
                 self.observations[key] = self.swap_and_flatten(obs)
             for name in ("actions", "agent_values", "agent_log_probs", "agent_advantages", "agent_returns",
-                         "orders", "order_log_probs", "history_length", "role_noise", "role_state"):
+                         "orders", "order_log_probs", "role_noise"):
                 if getattr(self, name) is not None:
                     setattr(self, name, self.swap_and_flatten(getattr(self, name)))
             self.generator_ready = True
+        size = self.buffer_size * self.n_envs
+        indices = np.random.permutation(size) if self.role_store is None else self.role_store.sample_order()
         if batch_size is None:
-            batch_size = self.buffer_size * self.n_envs
-        for start in range(0, self.buffer_size * self.n_envs, batch_size):
+            batch_size = size
+        for start in range(0, size, batch_size):
             yield self._get_samples(indices[start : start + batch_size])
-
-    def _history_windows(self, batch_inds: np.ndarray) -> np.ndarray:
-        # flat index i = e * T + t (swap_and_flatten); the window ending at step t of env e is
-        # rows [t, t + H) of env e's [prefix ; obs] block, which has T + H - 1 rows.
-        env, step = np.divmod(batch_inds, self.buffer_size)
-        first = env * (self.buffer_size + self.history_len - 1) + step
-        rows = first[:, None] + np.arange(self.history_len)[None, :]
-        return self._window_source[rows]  # (B, H, n, d) (d + hidden with carried role states)
 
     def _get_samples(self, batch_inds: np.ndarray, env=None) -> RPMATRolloutSamples:  # type: ignore[override]
         actions = self.actions[batch_inds].reshape(len(batch_inds), self.n_agents, -1)
         actions_t = self.to_torch(actions)
         actions_t = actions_t.squeeze(-1).long() if self.discrete else actions_t
-        history = history_length = None
-        if self.history_len:
-            history = self.to_torch(self._history_windows(batch_inds))
-            length = self.history_length[batch_inds].reshape(-1)
-            if self.role_state is not None:  # the carried state is exact from the rollout's first step on
-                length = np.minimum(length, batch_inds % self.buffer_size + 1)
-            history_length = th.as_tensor(length, device=self.device)
+        role_memory = None
+        if self.role_store is not None:
+            role_memory = self.role_store.batch(batch_inds, self.observations["obs"], self.device)
         return RPMATRolloutSamples(
             observations={key: self.to_torch(obs[batch_inds]) for key, obs in self.observations.items()},
             actions=actions_t,
@@ -235,6 +234,5 @@ class RPMATRolloutBuffer(DictRolloutBuffer):
             orders=th.as_tensor(self.orders[batch_inds], device=self.device),
             old_order_log_probs=self.to_torch(self.order_log_probs[batch_inds].reshape(-1)),
             role_noise=None if self.role_noise is None else self.to_torch(self.role_noise[batch_inds]),
-            history=history,
-            history_length=history_length,
+            role_memory=role_memory,
         )

@@ -149,9 +149,9 @@ def order_follows_the_leader(model: BaseAlgorithm, n_agents: int, n_symbols: int
             first_symbols = rng.integers(k, size=n)
             for leader in (0, 1):
                 first, now = obs(first_symbols, leader), obs((a, b) + (0,) * (n - 2), None)
-                hist, length = policy.advance_history(None, None, first["obs"], th.ones(1, dtype=th.bool))
-                hist, length = policy.advance_history(hist, length, now["obs"], th.zeros(1, dtype=th.bool))
-                orders.append(policy.act(now, hist, length, deterministic=True).order[0].tolist())
+                memory = policy.advance_memory(None, first["obs"], th.ones(1, dtype=th.bool))
+                memory = policy.advance_memory(memory, now["obs"], th.zeros(1, dtype=th.bool))
+                orders.append(policy.act(now, memory, deterministic=True).order[0].tolist())
             differ += int(orders[0] != orders[1])
             total += 1
     return differ / total

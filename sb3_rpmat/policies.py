@@ -34,11 +34,11 @@ from sb3_rpmat.nn.decoder import OrderedDecoder
 from sb3_rpmat.nn.encoder import MATEncoder
 from sb3_rpmat.nn.init import mat_init_
 from sb3_rpmat.nn.rgca import RGCA, ObservationScorer
-from sb3_rpmat.nn.role_encoder import RoleEncoder, RoleOutput, left_align
+from sb3_rpmat.nn.role_encoder import RoleEncoder, RoleOutput
+from sb3_rpmat.role_memory import ROLE_MEMORIES, RoleBatch, RoleMemory, memory_type
 
 ORDER_MODES = ("learned", "fixed", "random")
 ROLE_MODES = ("learned", "agent_id", "random", "none")
-ROLE_MEMORIES = ("window", "recurrent")
 TensorDict = dict[str, th.Tensor]
 
 
@@ -84,11 +84,13 @@ class RPMATPolicy(ActorCriticPolicy):
     :param n_roles: number of role prototypes ``d``
     :param role_hidden: GRU / prototype size
     :param history_len: observations the role encoder sees (current one included); with
-        ``role_memory="recurrent"``, the steps training back-propagates through
+        ``role_memory="recurrent"``, the length of the chunks training runs the GRU over
+        (truncated back-propagation through time)
     :param role_memory: ``"window"``: the role GRU reruns over the last ``history_len`` observations
         at every step (the default); ``"recurrent"``: its state is carried through the episode, one
-        GRU step per env step when acting, and training back-propagates through the last
-        ``history_len`` steps (see :mod:`sb3_rpmat.nn.role_encoder`)
+        GRU step per env step when acting, and training runs the GRU once over each chunk of
+        ``history_len`` consecutive steps from the state stored at its start (see
+        :mod:`sb3_rpmat.role_memory`)
     :param gumbel_tau: Gumbel-Softmax temperature (Eq 5)
     :param score_scale: Plackett-Luce logits are ``score_scale * S``; 1 is the paper's Eq 10-11
     :param decode: accepted for old checkpoints (``"cache"`` or ``"recompute"``); both decode with the
@@ -170,22 +172,13 @@ class RPMATPolicy(ActorCriticPolicy):
 
     @property
     def uses_history(self) -> bool:
+        """The policy has a role encoder, so a role memory to carry (:meth:`advance_memory`)."""
         return self.role_mode == "learned"
 
     @property
-    def recurrent_roles(self) -> bool:
-        """The role encoder carries a GRU state (``role_memory="recurrent"``) instead of a window."""
-        return self.uses_history and self.role_memory == "recurrent"
-
-    @property
-    def window_len(self) -> int:
-        """Observation window the rollout buffer must rebuild (0: no role encoder)."""
-        return self.history_len if self.uses_history else 0
-
-    @property
-    def role_state_dim(self) -> int:
-        """Per-agent size of the carried role state the buffer must store (0: none)."""
-        return self.role_hidden if self.recurrent_roles else 0
+    def memory_kind(self) -> str | None:
+        """The role memory the rollout carries and the buffer stores (``None``: no role encoder)."""
+        return self.role_memory if self.uses_history else None
 
     @property
     def role_noise_dim(self) -> int:
@@ -228,103 +221,33 @@ class RPMATPolicy(ActorCriticPolicy):
         )
         return data
 
-    # history -----------------------------------------------------------------------------------
-    def advance_history(
-        self, history: th.Tensor | None, length: th.Tensor | None, obs: th.Tensor, episode_start: th.Tensor | None
-    ) -> tuple[th.Tensor, th.Tensor]:
-        """Append the newest observation to a right-aligned window (or advance the carried state).
+    # role memory (sb3_rpmat.role_memory) -----------------------------------------------------
+    def advance_memory(
+        self, memory: RoleMemory | None, obs: th.Tensor, episode_start: th.Tensor | None
+    ) -> RoleMemory | None:
+        """The role memory after the observation just received (the role GRU's step happens here).
 
-        :param history: ``None`` (nothing seen yet) or what the last call returned: with the
-            window memory ``(batch, H, n, obs_dim + role_hidden)``, each step's observation and
-            the role GRU run started at it (:meth:`_advance_runs`); with
-            ``role_memory="recurrent"`` ``(batch, H, n, obs_dim + 2 * role_hidden)``: each step's
-            observation, the role state before it and the state after it
-        :param length: ``(batch,)`` episode steps in the window
-        :param obs: ``(batch, n, obs_dim)`` the observation just received
+        :param memory: what the last call returned, or ``None`` (nothing seen yet)
+        :param obs: ``(batch, n, obs_dim)``
         :param episode_start: ``(batch,)`` bool, True where ``obs`` starts an episode
+        :return: a :class:`~sb3_rpmat.role_memory.WindowMemory` or
+            :class:`~sb3_rpmat.role_memory.RecurrentMemory`; ``None`` without a role encoder
         """
-        with native_kernels():
-            if self.recurrent_roles:
-                return self._advance_state(history, length, obs, episode_start)
-            if self.role_encoder is not None:
-                return self._advance_runs(history, length, obs, episode_start)
-        if history is None or length is None:  # no role encoder: a plain observation window
-            history, length = self._empty_history(obs, self.obs_dim)
-        return th.cat([history[:, 1:], obs.unsqueeze(1)], dim=1), self._next_length(length, episode_start)
-
-    def _empty_history(self, obs: th.Tensor, width: int) -> tuple[th.Tensor, th.Tensor]:
-        """A window of zeros ``(batch, H, n, width)`` with no episode step in it."""
-        batch = obs.shape[0]
-        history = obs.new_zeros(batch, self.history_len, self.n_agents, width)
-        return history, th.zeros(batch, dtype=th.long, device=obs.device)
-
-    def _next_length(self, length: th.Tensor, episode_start: th.Tensor | None) -> th.Tensor:
-        """Episode steps inside the window after one more step (1 where an episode starts)."""
-        length = (length + 1).clamp_max(self.history_len)
-        if episode_start is not None:
-            length = th.where(episode_start.bool(), th.ones_like(length), length)
-        return length
-
-    @th.no_grad()
-    def _advance_runs(
-        self, history: th.Tensor | None, length: th.Tensor | None, obs: th.Tensor, episode_start: th.Tensor | None
-    ) -> tuple[th.Tensor, th.Tensor]:
-        """The window, each position with the role GRU run that started at its observation.
-
-        Position ``p`` of the window (newest last) holds ``[obs_p, h_p]``: ``h_p`` is the GRU state
-        after running from zero over the window's observations from ``p`` to the newest. A new
-        observation advances every run by one GRU step (one batched step over ``H`` runs instead
-        of ``H`` sequential steps over one window when acting) and starts a run from zero; the
-        window's output for ``length`` steps is the run started ``length - 1`` steps ago, the
-        same number :meth:`RoleEncoder.forward` computes from the window alone.
-        """
-        assert self.role_encoder is not None
-        batch, d, hidden = obs.shape[0], self.obs_dim, self.role_hidden
-        if history is None or length is None:
-            history, length = self._empty_history(obs, d + hidden)
-        runs = th.cat([history[:, 1:, :, d:], obs.new_zeros(batch, 1, self.n_agents, hidden)], dim=1)
-        window = th.cat([history[:, 1:, :, :d], obs.unsqueeze(1)], dim=1)
-        history = th.cat([window, self.role_encoder.step_runs(obs, runs)], dim=-1)
-        return history, self._next_length(length, episode_start)  # runs from before an episode: never read
-
-    @th.no_grad()
-    def _advance_state(
-        self, history: th.Tensor | None, length: th.Tensor | None, obs: th.Tensor, episode_start: th.Tensor | None
-    ) -> tuple[th.Tensor, th.Tensor]:
-        """One GRU step per env step; the window keeps ``[obs, state before, state after]`` per step."""
-        assert self.role_encoder is not None
-        d, hidden = self.obs_dim, self.role_hidden
-        if history is None or length is None:
-            history, length = self._empty_history(obs, d + 2 * hidden)
-        h_prev = history[:, -1, :, d + hidden :]  # the state after the previous step
-        if episode_start is not None:
-            h_prev = th.where(episode_start.bool().view(-1, 1, 1), th.zeros_like(h_prev), h_prev)
-        length = self._next_length(length, episode_start)
-        entry = th.cat([obs, h_prev, self.role_encoder.step(obs, h_prev)], dim=-1).unsqueeze(1)
-        return th.cat([history[:, 1:], entry], dim=1), length
-
-    def stored_role_state(self, history: th.Tensor | None) -> th.Tensor | None:
-        """What the rollout buffer keeps besides the observations: the role state before the step."""
-        if not self.recurrent_roles or history is None:
+        if self.role_encoder is None:
             return None
-        return history[:, -1, :, self.obs_dim : self.obs_dim + self.role_hidden]
+        with th.no_grad(), native_kernels():
+            if memory is None:
+                memory = memory_type(self.role_memory).empty(obs, self.role_hidden, self.history_len)
+            return memory.advance(self.role_encoder, obs, episode_start)
 
     # the model ---------------------------------------------------------------------------------
     def _role_vectors(
-        self,
-        obs: TensorDict,
-        history: th.Tensor | None,
-        length: th.Tensor | None,
-        role_noise: th.Tensor | None,
-        sample: bool,
-        incremental: bool = False,
+        self, obs: TensorDict, memory: RoleMemory | RoleBatch | None, role_noise: th.Tensor | None, sample: bool
     ) -> tuple[th.Tensor | None, RoleOutput | None, th.Tensor | None]:
         """Role vectors ``g`` for RGCA, the role encoder's output and the noise to store.
 
-        ``incremental`` (acting): read the GRU states :meth:`advance_history` carried (the window's
-        run, or the recurrent state) instead of rerunning the GRU over the window (training, from
-        zero or from the stored start state); both give the same numbers on a window the rollout
-        filled.
+        The memory reads its own role logits: an acting memory from the GRU states it carries, a
+        training input by rerunning the GRU (the same numbers); ``None``: the current observation only.
         """
         agent_obs = obs["obs"]
         if self.role_mode == "none":
@@ -337,25 +260,11 @@ class RPMATPolicy(ActorCriticPolicy):
                 role_noise = th.nn.functional.one_hot(idx, self.n_roles).float()
             return role_noise, None, role_noise
         assert self.role_encoder is not None
-        if self.recurrent_roles and history is not None and length is not None:
-            d, hidden = self.obs_dim, self.role_hidden
-            if incremental:  # acting: the states advance_history computed
-                newest = history[:, -1]
-                role = self.role_encoder.from_states(newest[..., d + hidden :], newest[..., d : d + hidden], length)
-            else:  # training: rerun the window from the state stored before its first step
-                h0 = left_align(history[..., d : d + hidden], length.clamp(1, history.shape[1]))[:, 0]
-                role = self.role_encoder(history[..., :d], length, h0)
-        elif (incremental and history is not None and length is not None
-              and history.shape[-1] == self.obs_dim + self.role_hidden):  # acting: the window's run
-            positions = (history.shape[1] - length.clamp(1, history.shape[1])).view(-1, 1, 1, 1)
-            index = positions.expand(-1, 1, *history.shape[2:3], self.role_hidden)
-            z_now = history[..., self.obs_dim :].gather(1, index).squeeze(1)  # (batch, n, hidden)
-            role = self.role_encoder.from_states(z_now, z_now, length)  # acting reads no prev_logits
+        if memory is None:
+            length = th.ones(agent_obs.shape[0], dtype=th.long, device=agent_obs.device)
+            role = self.role_encoder(agent_obs.unsqueeze(1), length)
         else:
-            if history is None or length is None:  # only the current observation is known
-                history = agent_obs.unsqueeze(1)
-                length = th.ones(agent_obs.shape[0], dtype=th.long, device=agent_obs.device)
-            role = self.role_encoder(history[..., : self.obs_dim], length)
+            role = memory.read(self.role_encoder)
         if role_noise is None and sample:
             role_noise = sample_gumbel(role.logits)
         return self.role_encoder.assign(role.logits, role_noise), role, role_noise
@@ -372,47 +281,28 @@ class RPMATPolicy(ActorCriticPolicy):
         return th.arange(self.n_agents, device=device).expand(batch, -1)
 
     def _encode(
-        self,
-        obs: TensorDict,
-        history: th.Tensor | None,
-        length: th.Tensor | None,
-        role_noise: th.Tensor | None,
-        sample: bool,
-        incremental: bool = False,
+        self, obs: TensorDict, memory: RoleMemory | RoleBatch | None, role_noise: th.Tensor | None, sample: bool
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor | None, RoleOutput | None, th.Tensor | None, th.Tensor | None]:
         o_hat, values = self.encoder(obs["obs"])  # (batch, n, n_embd), (batch, n)
-        g, role, role_noise = self._role_vectors(obs, history, length, role_noise, sample, incremental)
+        g, role, role_noise = self._role_vectors(obs, memory, role_noise, sample)
         scores = self.scorer(g, o_hat) if self.scorer is not None else None
         return o_hat, values, g, role, role_noise, scores
 
     @th.no_grad()
-    def act(
-        self,
-        obs: TensorDict,
-        history: th.Tensor | None = None,
-        length: th.Tensor | None = None,
-        deterministic: bool = False,
-    ) -> ActOutput:
+    def act(self, obs: TensorDict, memory: RoleMemory | None = None, deterministic: bool = False) -> ActOutput:
         """Rollout step: sample (or pick greedily) roles, an order and the actions.
 
         :param obs: joint observation tensors
-        :param history: what :meth:`advance_history` returned: the right-aligned observation
-            window with the role GRU's runs ``(batch, H, n, obs_dim + role_hidden)``, with
-            ``role_memory="recurrent"`` ``(batch, H, n, obs_dim + 2 * role_hidden)`` (observations
-            and carried states)
-        :param length: ``(batch,)`` episode steps inside the window
+        :param memory: what :meth:`advance_memory` returned for ``obs`` (``None``: the role encoder
+            sees the current observation only)
         :param deterministic: greedy order (MAT-Random keeps its random order), noise-free roles (RPMAT-Random keeps
             its random one-hot roles), mean / argmax actions: the ablations act greedily as they were trained
         """
         with native_kernels():  # rollout-sized tensors: see sb3_rpmat.common.kernels
-            return self._act(obs, history, length, deterministic)
+            return self._act(obs, memory, deterministic)
 
-    def _act(
-        self, obs: TensorDict, history: th.Tensor | None, length: th.Tensor | None, deterministic: bool
-    ) -> ActOutput:
-        o_hat, values, g, _, role_noise, scores = self._encode(
-            obs, history, length, None, not deterministic, incremental=True
-        )
+    def _act(self, obs: TensorDict, memory: RoleMemory | None, deterministic: bool) -> ActOutput:
+        o_hat, values, g, _, role_noise, scores = self._encode(obs, memory, None, not deterministic)
         batch = o_hat.shape[0]
         dist = self._order_distribution(scores, batch, o_hat)
         if dist is None:
@@ -432,16 +322,21 @@ class RPMATPolicy(ActorCriticPolicy):
         obs: TensorDict,
         actions: th.Tensor,
         order: th.Tensor,
-        history: th.Tensor | None,
-        length: th.Tensor | None,
-        role_noise: th.Tensor | None,
+        memory: RoleBatch | RoleMemory | None,
+        length: th.Tensor | None = None,
+        role_noise: th.Tensor | None = None,
     ) -> EvalOutput:
         """Re-score stored steps in their stored order, replaying the stored role noise.
 
         :param actions: ``(batch, n)`` or ``(batch, n, A)`` agent-indexed
         :param order: ``(batch, n)`` the sampled order
+        :param memory: the minibatch's role memory (``RPMATRolloutSamples.role_memory``; an acting
+            memory also works, without gradients into the GRU)
+        :param length: not read (the memory holds its lengths); kept so that calls of the former form
+            ``evaluate(obs, actions, order, batch.history, batch.history_length, batch.role_noise)`` work
+        :param role_noise: the stored Gumbel noise (or random roles)
         """
-        o_hat, values, _, role, _, scores = self._encode(obs, history, length, role_noise, sample=False)
+        o_hat, values, _, role, _, scores = self._encode(obs, memory, role_noise, sample=False)
         log_prob, entropy = self.decoder.evaluate(o_hat, order, actions, obs["action_mask"])
         dist = self._order_distribution(scores, o_hat.shape[0], o_hat)
         if dist is None:
@@ -496,27 +391,24 @@ class RPMATPolicy(ActorCriticPolicy):
 
         Like SB3's recurrent policies: pass the returned ``state`` and ``episode_start`` back on
         the next call (``evaluate_policy`` and ``EvalCallback`` do). ``state`` is
-        ``(history, length)`` when the policy uses a history, else ``None``.
+        the role memory's fields as numpy arrays when the policy has a role encoder, else ``None``.
         """
         self.set_training_mode(False)
         obs_any, vectorized = self.obs_to_tensor(observation)
         obs = cast(TensorDict, obs_any)
-        history = length = None
+        memory = None
         if self.uses_history:
-            prev_hist, prev_len = (None, None) if state is None else (
-                th.as_tensor(state[0], device=self.device), th.as_tensor(state[1], device=self.device)
-            )
+            kind = memory_type(self.role_memory)
+            prev = None if state is None else kind(*(th.as_tensor(field, device=self.device) for field in state))
             starts = None if episode_start is None else th.as_tensor(np.asarray(episode_start), device=self.device)
-            history, length = self.advance_history(prev_hist, prev_len, obs["obs"], starts)
-        actions = self.act(obs, history, length, deterministic=deterministic).actions.cpu().numpy()
+            memory = self.advance_memory(prev, obs["obs"], starts)
+        actions = self.act(obs, memory, deterministic=deterministic).actions.cpu().numpy()
         actions = actions.reshape((-1, *space_shape(self.action_space)))
         if isinstance(self.action_space, spaces.Box):
             actions = np.clip(actions, self.action_space.low, self.action_space.high)
         if not vectorized:
             actions = actions.squeeze(axis=0)
-        new_state = None
-        if history is not None and length is not None:
-            new_state = (history.cpu().numpy(), length.cpu().numpy())
+        new_state = None if memory is None else tuple(field.cpu().numpy() for field in memory)
         return actions, new_state
 
 

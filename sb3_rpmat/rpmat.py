@@ -36,6 +36,7 @@ from sb3_rpmat.common.batched_subproc import env_groups
 from sb3_rpmat.common.kernels import native_kernels
 from sb3_rpmat.common.spaces import space_shape
 from sb3_rpmat.policies import RPMATPolicy, TensorDict
+from sb3_rpmat.role_memory import RoleMemory, put_rows, take_rows
 
 
 class RPMAT(PPO):
@@ -108,8 +109,7 @@ class RPMAT(PPO):
         self.value_norm_update = value_norm_update
         self.huber_delta = huber_delta
         self.overlap_rollout = overlap_rollout
-        self._history: th.Tensor | None = None
-        self._history_length: th.Tensor | None = None
+        self._role_memory: RoleMemory | None = None  # what the policy's role encoder carries between steps
         #: max |ratio - 1| (and |value change|) on the first minibatch of the last train() call
         self.first_minibatch_deviation: dict[str, float] = {}
         super().__init__(
@@ -131,24 +131,23 @@ class RPMAT(PPO):
             gamma=self.gamma,
             gae_lambda=self.gae_lambda,
             n_envs=self.n_envs,
-            history_len=self.policy.window_len,
+            role_memory=self.policy.memory_kind,
+            history_len=self.policy.history_len,
+            role_hidden=self.policy.role_hidden,
             role_dim=self.policy.role_noise_dim,
-            role_state_dim=self.policy.role_state_dim,
         )
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_history", "_history_length"]
+        return [*super()._excluded_save_params(), "_role_memory"]
 
     def _setup_learn(self, total_timesteps: int, callback: Any = None, reset_num_timesteps: bool = True,
                      tb_log_name: str = "run", progress_bar: bool = False) -> tuple[int, BaseCallback]:
         restart = reset_num_timesteps or self._last_obs is None
         result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
-        if restart or self._history is None:
-            self._history = self._history_length = None
-            if self.policy.uses_history:
-                obs = cast(TensorDict, obs_as_tensor(self._last_obs, self.device))["obs"]  # type: ignore[arg-type]
-                starts = th.ones(obs.shape[0], dtype=th.bool, device=self.device)
-                self._history, self._history_length = self.policy.advance_history(None, None, obs, starts)
+        if restart or self._role_memory is None:
+            obs = cast(TensorDict, obs_as_tensor(self._last_obs, self.device))["obs"]  # type: ignore[arg-type]
+            starts = th.ones(obs.shape[0], dtype=th.bool, device=self.device)
+            self._role_memory = self.policy.advance_memory(None, obs, starts)
         return result
 
     # rollout -----------------------------------------------------------------------------------
@@ -179,7 +178,7 @@ class RPMAT(PPO):
         """Collect ``n_rollout_steps`` per env, storing the sampled order and role noise.
 
         Follows the structure of SB3's ``OnPolicyAlgorithm.collect_rollouts`` (callbacks, info
-        buffer, time-limit bootstrapping), with per-agent values and the role-history window.
+        buffer, time-limit bootstrapping), with per-agent values and the role memory.
         With a :class:`~sb3_rpmat.common.batched_subproc.BatchedSubprocVecEnv` of several env
         groups (``overlap_rollout``), the policy acts for one group's envs while the others
         step (:meth:`_collect_groups`). The decoder folds its weights once for the rollout
@@ -190,8 +189,7 @@ class RPMAT(PPO):
         assert self._last_episode_starts is not None
         self.policy.set_training_mode(False)
         rollout_buffer.reset()
-        if self._history is not None and not self.policy.recurrent_roles:
-            rollout_buffer.set_history_prefix(self._history[:, :-1, :, : self.policy.obs_dim].cpu().numpy())
+        rollout_buffer.start_rollout(self._role_memory)
         callback.on_rollout_start()
         groups = env_groups(env) if self.overlap_rollout else None
         with self.policy.decoder.fixed_weights():  # no update inside a rollout: fold once
@@ -205,19 +203,17 @@ class RPMAT(PPO):
         callback.on_rollout_end()
         return True
 
-    def _advance_history(self, obs: th.Tensor, dones: np.ndarray, envs: slice | None = None) -> None:
-        """Append the new observations of ``envs`` (all: ``None``) to the role history."""
-        if self._history is None or self._history_length is None:
+    def _advance_memory(self, obs: th.Tensor, dones: np.ndarray, envs: slice | None = None) -> None:
+        """Advance the role memory of ``envs`` (all: ``None``) with their new observations."""
+        if self._role_memory is None:
             return
         starts = th.as_tensor(dones, device=self.device)
         if envs is None:
-            self._history, self._history_length = self.policy.advance_history(
-                self._history, self._history_length, obs, starts
-            )
+            self._role_memory = self.policy.advance_memory(self._role_memory, obs, starts)
         else:
-            self._history[envs], self._history_length[envs] = self.policy.advance_history(
-                self._history[envs], self._history_length[envs], obs, starts
-            )
+            advanced = self.policy.advance_memory(take_rows(self._role_memory, envs), obs, starts)
+            assert advanced is not None
+            put_rows(self._role_memory, envs, advanced)
 
     def _collect_groups(
         self,
@@ -230,7 +226,7 @@ class RPMAT(PPO):
         """The rollout loop, over env groups: with one group (``groups=None``) it is SB3's loop.
 
         At every step, group by group: wait for the group's previous step (store it, advance its
-        history), then act on its new observation and send the actions. With several groups of a
+        role memory), then act on its new observation and send the actions. With several groups of a
         :class:`~sb3_rpmat.common.batched_subproc.BatchedSubprocVecEnv` (``overlap_rollout``) one
         group's envs step while the policy acts for the next group; the last group acts after the
         step's callbacks, so with one group nothing is in flight when a callback stops the rollout.
@@ -238,7 +234,7 @@ class RPMAT(PPO):
         grouping; only the random numbers are drawn per group.
 
         When a callback stops the rollout, the steps still in flight land: their observations
-        become ``_last_obs`` and enter the role history (not the buffer, which the next rollout
+        become ``_last_obs`` and enter the role memory (not the buffer, which the next rollout
         resets), so that the next ``learn(reset_num_timesteps=False)`` replays exactly.
         """
         assert isinstance(self._last_obs, dict) and self._last_episode_starts is not None
@@ -264,28 +260,28 @@ class RPMAT(PPO):
             for key in obs:
                 obs[key][part] = new_obs[key]
             starts[part] = dones
-            self._advance_history(th.as_tensor(new_obs["obs"], device=self.device), dones, None if single else part)
+            self._advance_memory(th.as_tensor(new_obs["obs"], device=self.device), dones, None if single else part)
 
         def act(group: int) -> None:
             part = parts[group]
             obs_part = {key: value[part].copy() for key, value in obs.items()}
             obs_tensor = cast(TensorDict, obs_as_tensor(obs_part, self.device))
-            history = None if self._history is None else self._history[part]
-            length = None if self._history_length is None else self._history_length[part].clone()
-            out = self.policy.act(obs_tensor, history, length)
+            # views of the envs' rows: stored at the group's next wait, before its memory advances
+            memory = None if self._role_memory is None else take_rows(self._role_memory, part)
+            out = self.policy.act(obs_tensor, memory)
             actions = out.actions.cpu().numpy()
             send(group, self._env_actions(actions))
-            sent[group] = (obs_part, actions, starts[part].copy(), out, length, self.policy.stored_role_state(history))
+            sent[group] = (obs_part, actions, starts[part].copy(), out, memory)
 
         def receive(group: int) -> tuple[np.ndarray, np.ndarray, list[dict[str, Any]]]:
             new_obs, rewards, dones, infos = wait(group)
             record = sent[group]
             assert record is not None
-            obs_part, actions, starts_part, out, length, role_state = record
+            obs_part, actions, starts_part, out, memory = record
             sent[group] = None
             rollout_buffer.add(
                 obs_part, actions, self._agent_rewards(rewards, dones, infos), starts_part, out.agent_values,
-                out.agent_log_probs, out.order, out.order_log_prob, out.role_noise, length, role_state,
+                out.agent_log_probs, out.order, out.order_log_prob, out.role_noise, memory,
                 envs=None if single else parts[group],
             )
             land(group, new_obs, dones)
@@ -347,8 +343,8 @@ class RPMAT(PPO):
             (``None``: the current statistics)
         """
         policy = self.policy
-        ev = policy.evaluate(batch.observations, batch.actions, batch.orders, batch.history,
-                             batch.history_length, batch.role_noise)
+        ev = policy.evaluate(batch.observations, batch.actions, batch.orders, batch.role_memory,
+                             role_noise=batch.role_noise)
         alive = batch.observations["alive"]  # (B, n)
         n_alive = alive.sum().clamp_min(1.0)
         adv = batch.agent_advantages  # (B, n)

@@ -13,7 +13,7 @@ cd "$(dirname "$0")/.."
 VENV=${UPGRADE_VENV:-.venv-upgrade}
 PY=${PY:-python3}
 TORCH=${TORCH:-torch==2.13.0}
-PYTEST_ARGS=${PYTEST_ARGS:--m "not slow"}
+PYTEST_ARGS=${PYTEST_ARGS:--m "not slow and not sweep"}
 
 rm -rf "$VENV"
 "$PY" -m venv "$VENV"

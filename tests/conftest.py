@@ -7,6 +7,7 @@ import pytest
 import torch as th
 from gymnasium import spaces
 from pettingzoo.utils.env import ParallelEnv
+from stable_baselines3.common.callbacks import BaseCallback
 
 import envs
 from envs.joint import JointEnv
@@ -77,6 +78,17 @@ class ToyReach(ParallelEnv):
             {a: done for a in agents},
             {a: {} for a in agents},
         )
+
+
+class StopAt(BaseCallback):
+    """Stop the rollout at the ``calls``-th step (``on_step`` returns False there)."""
+
+    def __init__(self, calls: int) -> None:
+        super().__init__()
+        self.calls = calls
+
+    def _on_step(self) -> bool:
+        return self.n_calls < self.calls
 
 
 def make_toy_reach(**kwargs) -> JointEnv:

@@ -92,9 +92,9 @@ def test_old_decode_keyword_loads_and_decodes_with_the_cache(tmp_path, env_kind)
     obs = {k: th.as_tensor(v) for k, v in venv.reset().items()}
     acts = []
     for policy in (models[0].policy, loaded.policy):
-        history, length = policy.advance_history(None, None, obs["obs"], None)
+        memory = policy.advance_memory(None, obs["obs"], None)
         th.manual_seed(4)
-        acts.append(policy.act(obs, history, length))
+        acts.append(policy.act(obs, memory))
     assert acts[0].actions.equal(acts[1].actions) and acts[0].agent_log_probs.equal(acts[1].agent_log_probs)
     with pytest.raises(ValueError, match="decode"):
         make_model("rpmat", venv, policy_kwargs=dict(decode="fast"))

@@ -197,10 +197,15 @@ def test_video_gif_of_ant(tmp_path):
             experiment.record_video(run, tmp_path / "ant.mp4", max_frames=2)
 
 
-@pytest.mark.parametrize("algo", ["pmat", "rpmat_fix", "rpmat_random"])
-def test_order_ignores_the_leader_without_a_role_history(algo):
-    model = make_model(algo, _order_env(reveal="first"), n_steps=8, batch_size=8, seed=3)
-    assert orders.order_follows_the_leader(model, GAME["n_agents"], 4) == 0.0
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("algo", ["rpmat", "rpmat_recurrent"])
+def test_untrained_role_history_does_not_order_by_the_leader_yet(algo, seed):
+    """Following the step-0 leader is learned, not built in: RPMAT's role encoder reads the history
+    from the start, but untrained its greedy order changes with the step-0 leader in at most a
+    quarter of the observations, where training gets it to >= 0.75 (``test_learning.py``; the
+    README's runs: 0.83)."""
+    model = make_model(algo, _order_env(reveal="first"), n_steps=8, batch_size=8, seed=seed)
+    assert orders.order_follows_the_leader(model, GAME["n_agents"], 4) <= 0.25
 
 
 def test_order_follows_the_leader_when_roles_read_the_first_step(monkeypatch):
@@ -209,9 +214,10 @@ def test_order_follows_the_leader_when_roles_read_the_first_step(monkeypatch):
     policy = model.policy
     flag_column = 4  # one-hot of 4 symbols, then the flag
 
-    def flag_roles(obs, history, length, role_noise, sample, incremental=False):
-        # history (B, H, n, obs_dim + ...), right-aligned: step 0 sits at H - length
-        first_step = history[th.arange(history.shape[0]), history.shape[1] - length, :, : policy.obs_dim]
+    def flag_roles(obs, memory, role_noise, sample):
+        # the window memory's observations (B, H, n, obs_dim), right-aligned: step 0 sits at H - length
+        window, length = memory.observations, memory.length
+        first_step = window[th.arange(window.shape[0]), window.shape[1] - length]
         logits = th.zeros(*first_step.shape[:2], policy.n_roles)
         logits[..., 0] = 20.0 * first_step[..., flag_column]
         return logits, RoleOutput(logits, logits, length), None

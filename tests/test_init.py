@@ -51,11 +51,11 @@ def test_initial_continuous_actions_are_near_zero(preset: str) -> None:
     env = envs.make_env("ant8x1")
     model = make_model(preset, DummyVecEnv([lambda: env]), seed=0, policy_kwargs=dict(n_embd=64))
     obs = _obs_batch(env, 64)
-    actions = model.policy.act(obs, *model.policy.advance_history(None, None, obs["obs"], None), deterministic=True)
+    actions = model.policy.act(obs, model.policy.advance_memory(None, obs["obs"], None), deterministic=True)
     mean_abs = float(actions.actions.abs().mean())
     assert mean_abs < 0.02, mean_abs
     torch_init = make_model(preset, DummyVecEnv([lambda: env]), seed=0, policy_kwargs=dict(n_embd=64, init="torch"))
-    out = torch_init.policy.act(obs, *torch_init.policy.advance_history(None, None, obs["obs"], None), True)
+    out = torch_init.policy.act(obs, torch_init.policy.advance_memory(None, obs["obs"], None), True)
     assert float(out.actions.abs().mean()) > 5 * mean_abs  # the check would catch PyTorch's defaults
     env.close()
 
@@ -67,10 +67,10 @@ def test_initial_discrete_policies_are_near_uniform(preset: str) -> None:
     model = make_model(preset, DummyVecEnv([lambda: env]), seed=0, policy_kwargs=dict(n_embd=32, history_len=4))
     obs = _obs_batch(env, 64)
     policy = model.policy
-    hist, length = policy.advance_history(None, None, obs["obs"], None)
-    out = policy.act(obs, hist, length)
+    memory = policy.advance_memory(None, obs["obs"], None)
+    out = policy.act(obs, memory)
     with th.no_grad():
-        ev = policy.evaluate(obs, out.actions, out.order, hist, length, out.role_noise)
+        ev = policy.evaluate(obs, out.actions, out.order, memory, role_noise=out.role_noise)
     assert float(ev.agent_entropy.min()) >= 0.95 * math.log(5), ev.agent_entropy.min()
     if policy.learns_order:  # scores ~ sigmoid(0): Plackett-Luce near uniform over the 3! orders
         assert float(ev.order_entropy.min()) >= 0.95 * math.log(6)
@@ -81,7 +81,7 @@ def _greedy_orders(preset: str, steps: int) -> tuple[th.Tensor, th.Tensor | None
     model = make_model(preset, DummyVecEnv([lambda: env]), seed=0, policy_kwargs=dict(n_embd=32, history_len=4))
     obs = _obs_batch(env, steps)
     th.manual_seed(1)
-    out = model.policy.act(obs, *model.policy.advance_history(None, None, obs["obs"], None), deterministic=True)
+    out = model.policy.act(obs, model.policy.advance_memory(None, obs["obs"], None), deterministic=True)
     return out.order, out.roles
 
 

@@ -12,12 +12,13 @@ from functools import partial
 
 import numpy as np
 import pytest
-from conftest import make_order_game, make_toy_reach
-from stable_baselines3.common.callbacks import BaseCallback
+import torch as th
+from conftest import StopAt, make_order_game, make_toy_reach
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_rpmat import RPMAT, make_model
 from sb3_rpmat.common.batched_subproc import BatchedSubprocVecEnv
+from sb3_rpmat.role_memory import RecurrentMemory, WindowMemory
 
 pytestmark = pytest.mark.filterwarnings("ignore:os.fork\\(\\) was called:RuntimeWarning")
 MEMORY_PRESETS = ["rpmat", "rpmat_recurrent"]
@@ -25,15 +26,6 @@ TOL = 1e-5
 # PyTorch's init, not MAT's: MAT's small output gains make the scores nearly independent of the
 # roles at the start, so a stale role history would move the order ratios by less than TOL
 POLICY = dict(n_embd=16, history_len=3, init="torch")
-
-
-class _StopAt(BaseCallback):
-    def __init__(self, calls: int) -> None:
-        super().__init__()
-        self.calls = calls
-
-    def _on_step(self) -> bool:
-        return self.n_calls < self.calls
 
 
 def _record_deviations(model: RPMAT) -> list[dict[str, float]]:
@@ -63,13 +55,18 @@ def test_overlapped_rollout_stopped_early_then_resumed_replays_exactly(preset: s
     model = make_model(preset, venv, seed=0, n_steps=8, batch_size=32, n_epochs=1,
                        policy_kwargs=POLICY)
     try:
-        model.learn(64, callback=_StopAt(5))  # stops at the 5th step, mid-episode
+        model.learn(64, callback=StopAt(5))  # stops at the 5th step, mid-episode
         assert model.num_timesteps == 20
-        # the landed in-flight steps are in the role history: its newest entry is the current obs
+        # the landed in-flight steps are in the role memory: its newest step is the current obs
         # (the ratios below move by only ~1e-5 when it is not, too little to tell from rounding)
-        assert model._history is not None
-        newest = model._history[:, -1, :, : model.policy.obs_dim].numpy()
-        np.testing.assert_array_equal(newest, model._last_obs["obs"])
+        memory, current = model._role_memory, th.as_tensor(model._last_obs["obs"])
+        if isinstance(memory, WindowMemory):
+            np.testing.assert_array_equal(memory.observations[:, -1].numpy(), current.numpy())
+        else:  # the carried state took its GRU step on the current observation
+            assert isinstance(memory, RecurrentMemory)
+            with th.no_grad():
+                stepped = model.policy.role_encoder.step(current, memory.prev_state)
+            th.testing.assert_close(memory.state, stepped, atol=1e-6, rtol=0)
         deviations = _record_deviations(model)
         model.learn(64, reset_num_timesteps=False)
         _assert_exact(deviations, 2)

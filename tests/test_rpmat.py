@@ -19,6 +19,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from sb3_rpmat import RPMAT, make_model
 from sb3_rpmat.nn.decoder import OrderedDecoder, from_order, to_order
 from sb3_rpmat.nn.role_encoder import RoleEncoder
+from sb3_rpmat.role_memory import WindowBatch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from benchmarks.recompute import generate_recomputed  # noqa: E402  (MAT-style decoding, the reference)
@@ -182,17 +183,17 @@ def test_acting_reads_the_window_run_that_training_recomputes():
     starts = th.zeros(12, 2, dtype=th.bool)
     starts[0] = True
     starts[7, 1] = True
-    history = length = None
+    memory = None
     raw: list[th.Tensor] = []
     for t in range(12):
-        history, length = policy.advance_history(history, length, steps[t], starts[t])
+        memory = policy.advance_memory(memory, steps[t], starts[t])
         raw = [*raw[-2:], steps[t]]
         window = th.stack([th.zeros_like(steps[0])] * (3 - len(raw)) + raw, dim=1)  # right-aligned
-        obs = {"obs": steps[t]}
-        _, acted, _ = policy._role_vectors(obs, history, length, None, sample=False, incremental=True)
-        _, trained, _ = policy._role_vectors(obs, window, length, None, sample=False)
+        th.testing.assert_close(memory.observations, window)
+        acted = memory.read(policy.role_encoder)
+        trained = WindowBatch(window, memory.length).read(policy.role_encoder)
         th.testing.assert_close(acted.logits, trained.logits, atol=1e-5, rtol=0)
-    assert length.tolist() == [3, 3]  # env 1 restarted at t = 7: 5 steps since, capped at 3
+    assert memory.length.tolist() == [3, 3]  # env 1 restarted at t = 7: 5 steps since, capped at 3
 
 
 @pytest.mark.parametrize("preset", ["rpmat", "pmat", "rpmat_fix"])
@@ -204,10 +205,10 @@ def test_relabelling_agents_permutes_scores_and_actions(preset):
     obs_t = obs_as_tensor({k: v[None] for k, v in obs.items()}, "cpu")
     perm = th.tensor([2, 0, 1])
     permuted = {k: v[:, perm] if k != "state" else v for k, v in obs_t.items()}
-    hist, length = policy.advance_history(None, None, obs_t["obs"], None)
-    hist_p, _ = policy.advance_history(None, None, permuted["obs"], None)
-    out = policy.act(obs_t, hist, length, deterministic=True)
-    out_p = policy.act(permuted, hist_p, length, deterministic=True)
+    memory = policy.advance_memory(None, obs_t["obs"], None)
+    memory_p = policy.advance_memory(None, permuted["obs"], None)
+    out = policy.act(obs_t, memory, deterministic=True)
+    out_p = policy.act(permuted, memory_p, deterministic=True)
     assert th.allclose(out_p.scores, out.scores[:, perm], atol=1e-5)
     assert th.equal(out_p.actions, out.actions[:, perm])
     assert th.equal(perm[out_p.order], out.order)  # the same agents act in the same order

@@ -19,6 +19,10 @@ import numpy as np
 import pytest
 import yaml
 
+# Ray starts a local cluster per module: these run alone (`make sweep-check`), not beside the
+# xdist workers of `make test`, where two clusters on two cores starved each other.
+pytestmark = pytest.mark.sweep
+
 ray = pytest.importorskip("ray", reason="the sweep tests need the sweep extra: pip install -e '.[sweep]'")
 pytest.importorskip("ray.tune", reason="the sweep tests need ray[tune]: pip install -e '.[sweep]'")
 pytest.importorskip("optuna", reason="the sweep tests need optuna: pip install -e '.[sweep]'")

@@ -7,8 +7,7 @@ from functools import partial
 
 import numpy as np
 import pytest
-from conftest import make_order_game, make_toy_reach
-from stable_baselines3.common.callbacks import BaseCallback
+from conftest import StopAt, make_order_game, make_toy_reach
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
@@ -207,21 +206,12 @@ def test_overlapped_rollout_stores_each_envs_own_trajectory(preset, normalize, o
         model.env.close()
 
 
-class _StopAt(BaseCallback):
-    def __init__(self, calls: int) -> None:
-        super().__init__()
-        self.calls = calls
-
-    def _on_step(self) -> bool:
-        return self.n_calls < self.calls
-
-
 def test_overlapped_rollout_stopped_by_a_callback_leaves_no_step_in_flight():
     venv = BatchedSubprocVecEnv([partial(make_order_game)] * 4, n_workers=2, n_groups=2, start_method="fork")
     model = make_model("rpmat", venv, seed=0, n_steps=10, batch_size=40, n_epochs=1,
                        policy_kwargs=dict(n_embd=16, history_len=3))
     try:
-        _, callback = model._setup_learn(40, callback=_StopAt(3))
+        _, callback = model._setup_learn(40, callback=StopAt(3))
         assert not model.collect_rollouts(model.env, callback, model.rollout_buffer, n_rollout_steps=10)
         assert model.num_timesteps == 12 and not venv.waiting
         model.learn(40, reset_num_timesteps=False)  # and the env still works

@@ -35,7 +35,7 @@ class Rollout:
 
     def __init__(self, model: BaseAlgorithm, venv: VecEnv, n_episodes: int, deterministic: bool = True) -> None:
         policy: Any = model.policy
-        if not hasattr(policy, "act") or not hasattr(policy, "advance_history"):
+        if not hasattr(policy, "act") or not hasattr(policy, "advance_memory"):
             raise ValueError(f"{type(policy).__name__} acts for all agents at once: "
                              "it has no priority scores and there is no order to report")
         self.model, self.policy, self.venv = model, policy, venv
@@ -47,16 +47,14 @@ class Rollout:
         obs = venv.reset()
         leaders = _leaders(venv.unwrapped.reset_infos)
         starts = np.ones(n_envs, dtype=bool)
-        history = length = None
+        memory = None
         action_space = self.model.action_space
         self.episodes = 0
         while self.episodes < self.n_episodes:
             obs_t: Any = obs_as_tensor(obs, policy.device)  # type: ignore[arg-type]
             with th.no_grad():
-                if policy.uses_history:
-                    history, length = policy.advance_history(history, length, obs_t["obs"],
-                                                             th.as_tensor(starts, device=policy.device))
-                out = policy.act(obs_t, history, length, deterministic=self.deterministic)
+                memory = policy.advance_memory(memory, obs_t["obs"], th.as_tensor(starts, device=policy.device))
+                out = policy.act(obs_t, memory, deterministic=self.deterministic)
             yield obs, out, leaders  # type: ignore[misc]
             actions = out.actions.cpu().numpy().reshape((n_envs, *action_space.shape))  # type: ignore[misc]
             if isinstance(action_space, spaces.Box):

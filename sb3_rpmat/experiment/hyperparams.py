@@ -100,18 +100,30 @@ def get_algo(name: str) -> AlgoSpec:
         raise ExperimentError(str(exc.args[0])) from None
 
 
-def _read_sections(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, dict[str, Any]]:
-    """Sections of a hyperparameter file, after its ``inherit: <file stem>`` parent's."""
+def load_section_file(path: Path, seen: tuple[Path, ...], missing: str) -> dict[str, Any]:
+    """The mapping of sections in a YAML file of an ``inherit`` chain, with one-line errors.
+
+    :param path: the file
+    :param seen: the files that inherit from it (a repeat is a circular ``inherit``)
+    :param missing: the message when the file does not exist
+    :raises ExperimentError: circular, missing, invalid YAML or not a mapping
+    """
     if path in seen:
         raise ExperimentError(f"{path}: circular 'inherit'")
     if not path.is_file():
-        raise ExperimentError(f"hyperparameter file {path} not found")
+        raise ExperimentError(missing)
     try:
         data = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as exc:
         raise ExperimentError(f"{path}: invalid YAML ({exc.__class__.__name__})") from None
     if not isinstance(data, dict):
         raise ExperimentError(f"{path}: expected a mapping of sections")
+    return data
+
+
+def _read_sections(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, dict[str, Any]]:
+    """Sections of a hyperparameter file, after its ``inherit: <file stem>`` parent's."""
+    data = load_section_file(path, seen, f"hyperparameter file {path} not found")
     parent = data.pop("inherit", None)
     sections = _read_sections(path.parent / f"{parent}.yml", (*seen, path)) if parent else {}
     for name, section in data.items():

@@ -24,10 +24,15 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from sb3_rpmat.experiment.errors import ExperimentError
-from sb3_rpmat.experiment.hyperparams import HYPERPARAMS_DIR, _coerce, get_algo, merge, validate_hyperparams
+from sb3_rpmat.experiment.hyperparams import (
+    HYPERPARAMS_DIR,
+    _coerce,
+    get_algo,
+    load_section_file,
+    merge,
+    validate_hyperparams,
+)
 
 SEARCH_DIR = HYPERPARAMS_DIR / "search"
 #: distribution names of a search-space file
@@ -53,17 +58,8 @@ def _merge_space(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[s
 
 
 def _read_space(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, dict[str, Any]]:
-    if path in seen:
-        raise ExperimentError(f"{path}: circular 'inherit'")
-    if not path.is_file():
-        known = ", ".join(sorted(p.stem for p in SEARCH_DIR.glob("*.yml")))
-        raise ExperimentError(f"search space {path} not found (in {SEARCH_DIR}: {known})")
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise ExperimentError(f"{path}: invalid YAML ({exc.__class__.__name__})") from None
-    if not isinstance(data, dict):
-        raise ExperimentError(f"{path}: expected a mapping of sections")
+    known = ", ".join(sorted(p.stem for p in SEARCH_DIR.glob("*.yml")))
+    data = load_section_file(path, seen, f"search space {path} not found (in {SEARCH_DIR}: {known})")
     parent = data.pop("inherit", None)
     sections = _read_space(path.parent / f"{parent}.yml", (*seen, path)) if parent else {}
     for name, section in data.items():

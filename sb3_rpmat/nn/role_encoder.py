@@ -4,29 +4,23 @@ Each agent's recent observation history is summarised by a GRU into ``Z_traj``; 
 role prototypes ``Z_Phi`` come out of an MLP; the role logits are ``L = Z_traj . Z_Phi^T`` and the
 role assignment vector is ``g = GumbelSoftmax(L, tau)`` (Eq 5).
 
-History: the policy is given a right-aligned window of the last ``H`` observations (the newest
-last) and how many of them belong to the current episode (``length``). The window is rotated so
-that the episode's part starts at position 0 and the GRU runs from a zero state: its output at
-``length - 1`` depends on nothing before the episode started, which is what restarts the history
-at episode boundaries. The same window can be rebuilt exactly from the rollout buffer, so
-training sees the role logits the rollout saw. When acting, the policy does not rerun the GRU
-over the window: it carries, for each window position, the run that started there
-(:meth:`RoleEncoder.step_runs` advances them all by one step per env step) and reads the run
-whose length is the window's, the same number.
-
-Recurrent memory (``RPMATPolicy(role_memory="recurrent")``, an option; the window is the
-default): the GRU's state is carried through the whole episode (reset at episode starts) and
-advanced by one GRU step per env step (:meth:`RoleEncoder.step`), so acting costs one step
-instead of ``H`` and the memory reaches back to the episode's start. Training reruns the GRU
-over the last ``H`` steps (fewer at the episode's or the rollout's start) from the state stored
-before them (``h0`` of :meth:`RoleEncoder.forward`): truncated back-propagation through time
-over ``H`` steps, with exactly the rollout's numbers. Inside an episode shorter than ``H`` both
-memories compute the same thing.
+History: :meth:`RoleEncoder.forward` takes a right-aligned window of the last ``H`` observations
+(the newest last) and how many of them belong to the current episode (``length``). The window is
+rotated so that the episode's part starts at position 0 and the GRU runs from a zero state: its
+output at ``length - 1`` depends on nothing before the episode started, which is what restarts
+the history at episode boundaries. What the policy carries between env steps, what the rollout
+buffer stores and how training rebuilds it is :mod:`sb3_rpmat.role_memory`: the window memory
+carries one GRU run per window position (:meth:`RoleEncoder.step_runs` advances them all by one
+step per env step); the recurrent memory carries one state through the episode
+(:meth:`RoleEncoder.step`) and trains on chunks of consecutive steps
+(:meth:`RoleEncoder.run_chunks`). All three share one GRU cell (:meth:`RoleEncoder.cell`, the
+formula of ``nn.GRU``), so acting and training compute the same numbers.
 
 Regularisers: ``L_distinct`` (Eq 6) pushes prototypes apart. The paper's negative squared
 distance is unbounded below, so here the prototypes are L2-normalised (distances lie in [0, 4]).
-``L_consist`` (Eq 7) is ``KL(P_{t-1} || P_t)`` between the role distributions at the last two
-positions of the window, for samples whose episode has at least two steps in it.
+``L_consist`` (Eq 7) is ``KL(P_{t-1} || P_t)`` between the role distributions of a step and the
+step before it (the window memory: the last two positions of the window), for samples whose
+episode has at least two steps in the memory.
 """
 
 from __future__ import annotations
@@ -86,19 +80,16 @@ class RoleEncoder(nn.Module):
         """Role prototypes ``Z_Phi``, unit length: ``(n_roles, hidden)``."""
         return F.normalize(self.prototype_mlp(self.prototype_seed), dim=-1)
 
-    def forward(self, history: th.Tensor, length: th.Tensor, h0: th.Tensor | None = None) -> RoleOutput:
+    def forward(self, history: th.Tensor, length: th.Tensor) -> RoleOutput:
         """:param history: ``(batch, H, n_agents, obs_dim)`` right-aligned, newest last.
 
         :param length: ``(batch,)`` long, steps of the current episode in the window (1..H)
-        :param h0: ``(batch, n_agents, hidden)`` GRU state before the window's first step of the
-            episode (recurrent memory), or ``None`` for a zero start
         """
         batch, horizon, n_agents, obs_dim = history.shape
         length = length.clamp(1, horizon)
         x = left_align(history, length)  # (batch, H, n_agents, obs_dim)
         x = x.permute(0, 2, 1, 3).reshape(batch * n_agents, horizon, obs_dim)
-        start = None if h0 is None else h0.reshape(1, batch * n_agents, -1).contiguous()
-        out, _ = self.gru(self.input(x), start)  # (batch * n_agents, H, hidden); causal
+        out, _ = self.gru(self.input(x))  # (batch * n_agents, H, hidden); causal, from zero
         last = length.repeat_interleave(n_agents) - 1  # (batch * n_agents,)
         rows = th.arange(batch * n_agents, device=history.device)
         z_now = out[rows, last]
@@ -108,32 +99,62 @@ class RoleEncoder(nn.Module):
         prev_logits = (z_prev @ protos.T).view(batch, n_agents, self.n_roles)
         return RoleOutput(logits, prev_logits, length)
 
+    def input_gates(self, obs: th.Tensor) -> th.Tensor:
+        """The GRU's input projection ``W_i x + b_i`` of observations ``(..., obs_dim)`` -> ``(..., 3 hidden)``."""
+        return F.linear(self.input(obs), cast(th.Tensor, self.gru.weight_ih_l0), cast(th.Tensor, self.gru.bias_ih_l0))
+
+    def cell(self, gates_in: th.Tensor, h: th.Tensor) -> th.Tensor:
+        """One GRU step from ``h`` ``(..., hidden)`` given the input projection ``(..., 3 hidden)``.
+
+        ``nn.GRU``'s formula: ``r, z = sigmoid(W_i x + b_i + W_h h + b_h)``,
+        ``n = tanh(W_in x + b_in + r (W_hn h + b_hn))``, ``h' = n + z (h - n)``.
+        """
+        gates_h = F.linear(h, cast(th.Tensor, self.gru.weight_hh_l0), cast(th.Tensor, self.gru.bias_hh_l0))
+        cut = 2 * h.shape[-1]
+        if gates_h.requires_grad:  # split: one backward node, where slices would each zero a full-size gradient
+            in_rz, in_n = gates_in.split([cut, cut // 2], dim=-1)
+            h_rz, h_n = gates_h.split([cut, cut // 2], dim=-1)
+        else:  # acting: the same views, sliced (cheaper without autograd)
+            in_rz, in_n, h_rz, h_n = gates_in[..., :cut], gates_in[..., cut:], gates_h[..., :cut], gates_h[..., cut:]
+        r, z = th.sigmoid(in_rz + h_rz).chunk(2, dim=-1)
+        candidate = th.tanh(th.addcmul(in_n, r, h_n))
+        return th.addcmul(candidate, z, h - candidate)
+
     def step(self, obs: th.Tensor, h_prev: th.Tensor) -> th.Tensor:
         """One GRU step per agent (recurrent memory): ``(batch, n, obs_dim)``, ``(batch, n, hidden)`` -> ``h_t``."""
-        batch, n_agents, _ = obs.shape
-        x = self.input(obs).reshape(batch * n_agents, 1, -1)
-        out, _ = self.gru(x, h_prev.reshape(1, batch * n_agents, -1).contiguous())
-        return out.view(batch, n_agents, -1)
+        return self.cell(self.input_gates(obs), h_prev)
 
     def step_runs(self, obs: th.Tensor, runs: th.Tensor) -> th.Tensor:
         """One GRU step of several runs on the same observation (the window memory when acting).
 
         :param obs: ``(batch, n, obs_dim)``; :param runs: ``(batch, R, n, hidden)`` GRU states
-        :return: ``(batch, R, n, hidden)`` the states after ``obs``
+        :return: ``(batch, R, n, hidden)`` the states after ``obs`` (input projection computed once)
         """
-        gru, hidden = self.gru, runs.shape[-1]
-        # nn.GRU's formula, with the input projection computed once for all runs:
-        # r, z = sigmoid(W_i x + b_i + W_h h + b_h), n = tanh(W_in x + b_in + r (W_hn h + b_hn)), h' = n + z (h - n)
-        w_ih, b_ih, w_hh, b_hh = (cast(th.Tensor, getattr(gru, name)) for name in
-                                  ("weight_ih_l0", "bias_ih_l0", "weight_hh_l0", "bias_hh_l0"))
-        gi = F.linear(self.input(obs), w_ih, b_ih).unsqueeze(1)  # (batch, 1, n, 3 hidden)
-        gh = F.linear(runs, w_hh, b_hh)  # (batch, R, n, 3 hidden)
-        r, z = th.sigmoid(gi[..., : 2 * hidden] + gh[..., : 2 * hidden]).chunk(2, dim=-1)
-        candidate = th.tanh(th.addcmul(gi[..., 2 * hidden :], r, gh[..., 2 * hidden :]))
-        return th.addcmul(candidate, z, runs - candidate)
+        return self.cell(self.input_gates(obs).unsqueeze(1), runs)
+
+    def run_chunks(self, obs: th.Tensor, h0: th.Tensor, reset: th.Tensor) -> th.Tensor:
+        """The GRU once over each chunk of consecutive steps (recurrent memory, training).
+
+        :param obs: ``(C, L, n, obs_dim)`` chunks of observations
+        :param h0: ``(C, n, hidden)`` the state before each chunk's first step
+        :param reset: ``(C, L)`` bool: the state is zeroed before these steps (an episode starts)
+        :return: ``(C, L, n, hidden)`` the state after each step
+        """
+        gates_in = self.input_gates(obs)  # (C, L, n, 3 hidden): one projection for all steps
+        keep = (~reset).to(gates_in.dtype)[..., None, None]  # (C, L, 1, 1)
+        any_reset = reset.any(0).tolist()  # steps where some chunk resets: only those are masked
+        h, states = h0, []
+        for k, gates_k in enumerate(gates_in.unbind(1)):  # unbound, not sliced: one backward node
+            h = self.cell(gates_k, h * keep[:, k] if any_reset[k] else h)
+            states.append(h)
+        return th.stack(states, dim=1)
+
+    def logits(self, states: th.Tensor) -> th.Tensor:
+        """Role logits ``L = Z_traj . Z_Phi^T`` of GRU states ``(..., hidden)`` -> ``(..., n_roles)``."""
+        return states @ self.prototypes().T
 
     def from_states(self, h_now: th.Tensor, h_prev: th.Tensor, length: th.Tensor) -> RoleOutput:
-        """Role logits from carried GRU states (recurrent memory), no GRU step.
+        """Role logits from carried GRU states, no GRU step.
 
         :param h_now: ``(batch, n, hidden)`` the state after the current observation
         :param h_prev: ``(batch, n, hidden)`` the state before it (zeros at the episode's first step)
@@ -149,11 +170,13 @@ class RoleEncoder(nn.Module):
         return th.softmax(logits / self.tau, dim=-1)
 
     def distinct_loss(self) -> th.Tensor:
-        """Eq 6: minus the mean pairwise squared distance between (unit) prototypes."""
+        """Eq 6: minus the mean pairwise squared distance between (unit) prototypes.
+
+        For unit vectors ``sum_{j != l} ||z_j - z_l||^2 = sum_{j, l} (2 - 2 z_j . z_l) = 2 d^2 - 2 ||sum_j z_j||^2``.
+        """
         protos = self.prototypes()
-        sq_dist = th.cdist(protos, protos).pow(2)
         d = self.n_roles
-        return -sq_dist.sum() / (d * (d - 1))
+        return -(2 * d * d - 2 * protos.sum(0).pow(2).sum()) / (d * (d - 1))
 
     @staticmethod
     def consistency_loss(role: RoleOutput) -> th.Tensor:
