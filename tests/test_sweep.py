@@ -67,10 +67,17 @@ def steps_of(run_dir: Path) -> int:
 BUSY = "import time; t = time.perf_counter(); sum(range(20_000_000)); print(time.perf_counter() - t)"
 
 
+#: Ray starts its workers (where the trials run) at niceness 15: the probe runs at the same, so any
+#: other job on the machine, even a niced one, shows up as a lost core
+RAY_WORKER_NICENESS = 15
+
+
 def parallel_slowdown() -> float:
-    """How much slower two CPU-bound processes run side by side than one alone (1.0: two free cores)."""
+    """How much slower two CPU-bound processes run side by side than one alone (1.0: two free cores),
+    at the niceness of Ray's workers."""
     def run(n: int) -> float:
-        procs = [subprocess.Popen([sys.executable, "-c", BUSY], stdout=subprocess.PIPE, text=True) for _ in range(n)]
+        procs = [subprocess.Popen([sys.executable, "-c", BUSY], stdout=subprocess.PIPE, text=True,
+                                  preexec_fn=lambda: os.nice(RAY_WORKER_NICENESS)) for _ in range(n)]
         return max(float(p.communicate()[0]) for p in procs)
     alone = min(run(1) for _ in range(2))
     return run(2) / alone
