@@ -8,12 +8,14 @@
 # letting it fail the build (make upgrade-check), so drift is reported before it breaks a clone.
 #
 # Usage:  bash scripts/upgrade_check.sh            (venv in ${UPGRADE_VENV:-.venv-upgrade})
+#         TESTS=tests/test_envs.py bash scripts/upgrade_check.sh   (a part of the suite)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${UPGRADE_VENV:-.venv-upgrade}
 PY=${PY:-python3}
 TORCH=${TORCH:-torch==2.13.0}
-PYTEST_ARGS=${PYTEST_ARGS:--m "not slow and not sweep"}
+MARKERS=${MARKERS:-not slow and not sweep}   # pytest -m expression of the suite to run
+TESTS=${TESTS:-}                               # test files / node ids (default: the whole suite)
 
 rm -rf "$VENV"
 "$PY" -m venv "$VENV"
@@ -45,4 +47,5 @@ print("\n".join(sorted(drift)) if drift else "  none")
 PYEOF
 
 echo "== quick suite on the newest versions =="
-eval "\"$VENV/bin/python\" -m pytest -n 2 -q $PYTEST_ARGS"
+# shellcheck disable=SC2086  # TESTS is a list of paths
+"$VENV/bin/python" -m pytest -n 2 -q -m "$MARKERS" $TESTS
