@@ -44,16 +44,6 @@ class RPMATRolloutSamples(NamedTuple):
     role_noise: th.Tensor | None  # (B, n, d)
     role_memory: RoleBatch | None  # the role encoder's input: WindowBatch or ChunkBatch
 
-    @property
-    def history(self) -> RoleBatch | None:
-        """Former name of :attr:`role_memory` (``policy.evaluate(..., batch.history, batch.history_length, ...)``)."""
-        return self.role_memory
-
-    @property
-    def history_length(self) -> None:
-        """Former field: the lengths now live in :attr:`role_memory`."""
-        return None
-
 
 class RPMATRolloutBuffer(DictRolloutBuffer):
     """Rollout buffer with per-agent PPO fields, the sampled order and the role memory's record.

@@ -81,7 +81,7 @@ TABLE_COLUMNS = ("count", "episodes", "score_norm_mean", "score_norm_std", "cont
 
 
 # ------------------------------------------------------------------------------ recording
-def _groups_by_role(policy: Any, deterministic: bool) -> bool:
+def _groups_by_role(policy: Any) -> bool:
     """Whether the policy's role vectors name a role (else agents are grouped by index).
 
     RPMAT-Random draws a random one-hot role greedy or not, so its roles are named too.
@@ -466,7 +466,7 @@ def run_credit_study(
     :raises ValueError: the policy has no priority scores (MAPPO, IPPO, MAT, MAT-Random)
     """
     policy: Any = model.policy
-    by_role = _groups_by_role(policy, deterministic)
+    by_role = _groups_by_role(policy)
     records: dict[str, list[np.ndarray]] = {"scores": [], "groups": [], "leaders": [], "episodes": []}
     observations: dict[str, list[np.ndarray]] = {}
     numbered = EpisodeIds(venv)  # not closed here: closing would close venv, which the caller owns

@@ -323,7 +323,6 @@ class RPMATPolicy(ActorCriticPolicy):
         actions: th.Tensor,
         order: th.Tensor,
         memory: RoleBatch | RoleMemory | None,
-        length: th.Tensor | None = None,
         role_noise: th.Tensor | None = None,
     ) -> EvalOutput:
         """Re-score stored steps in their stored order, replaying the stored role noise.
@@ -332,8 +331,6 @@ class RPMATPolicy(ActorCriticPolicy):
         :param order: ``(batch, n)`` the sampled order
         :param memory: the minibatch's role memory (``RPMATRolloutSamples.role_memory``; an acting
             memory also works, without gradients into the GRU)
-        :param length: not read (the memory holds its lengths); kept so that calls of the former form
-            ``evaluate(obs, actions, order, batch.history, batch.history_length, batch.role_noise)`` work
         :param role_noise: the stored Gumbel noise (or random roles)
         """
         o_hat, values, _, role, _, scores = self._encode(obs, memory, role_noise, sample=False)

@@ -71,8 +71,8 @@ def test_rollout_gives_dead_agents_the_noop_with_probability_one(preset):
 
     batch = next(buf.get(buf.buffer_size * buf.n_envs))
     with th.no_grad():
-        ev = model.policy.evaluate(batch.observations, batch.actions, batch.orders, batch.history,
-                                   batch.history_length, batch.role_noise)
+        ev = model.policy.evaluate(batch.observations, batch.actions, batch.orders, batch.role_memory,
+                                   role_noise=batch.role_noise)
     dead_b = batch.observations["alive"] == 0
     assert ev.agent_log_probs[dead_b].abs().max() < 1e-6 and ev.agent_entropy[dead_b].abs().max() < 1e-6
     assert ev.agent_entropy[~dead_b].min() > 1e-3

@@ -176,8 +176,8 @@ def test_rank_loss_eq13_by_hand(preset):
     batch = next(buf.get(buf.buffer_size * buf.n_envs))
     size = batch.orders.shape[0]
     with th.no_grad():
-        ev = policy.evaluate(batch.observations, batch.actions, batch.orders, batch.history,
-                             batch.history_length, batch.role_noise)
+        ev = policy.evaluate(batch.observations, batch.actions, batch.orders, batch.role_memory,
+                             role_noise=batch.role_noise)
     logits = 3.0 * ev.scores.double().numpy()
     orders = batch.orders.numpy()
     new_log_prob = np.array([_plackett_luce_log_prob(logits[i], orders[i]) for i in range(size)])
@@ -213,8 +213,8 @@ def _rows(batch: RPMATRolloutSamples, rows: slice) -> RPMATRolloutSamples:
 
 
 def _order_log_prob(policy, batch: RPMATRolloutSamples) -> th.Tensor:
-    return policy.evaluate(batch.observations, batch.actions, batch.orders, batch.history,
-                           batch.history_length, batch.role_noise).order_log_prob.detach()
+    return policy.evaluate(batch.observations, batch.actions, batch.orders, batch.role_memory,
+                           role_noise=batch.role_noise).order_log_prob.detach()
 
 
 def _rank_step(model, batch: RPMATRolloutSamples) -> th.Tensor:
