@@ -14,7 +14,7 @@ $(BIN)/.installed: setup.cfg pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q $(TORCH)
-	$(BIN)/python -m pip install -q -e ".[test,sweep]"
+	$(BIN)/python -m pip install -q -e ".[test,sweep,video]"
 	touch $@
 
 install: $(BIN)/.installed

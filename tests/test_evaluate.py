@@ -195,6 +195,16 @@ def test_video_gif_of_ant(tmp_path):
     except ImportError:
         with pytest.raises(ExperimentError, match="imageio-ffmpeg"):
             experiment.record_video(run, tmp_path / "ant.mp4", max_frames=2)
+        return
+    import imageio.v2 as imageio
+
+    # MP4 (the video extra): the frames read back, at the env's rate, and far smaller than the GIF
+    assert experiment.record_video(run, tmp_path / "ant.mp4", max_frames=12) == 12
+    reader = imageio.get_reader(str(tmp_path / "ant.mp4"))
+    assert reader.count_frames() == 12
+    assert reader.get_meta_data()["fps"] == pytest.approx(run.make_env(n_envs=1).get_attr("metadata")[0]["render_fps"])
+    experiment.record_video(run, tmp_path / "ant12.gif", max_frames=12)
+    assert (tmp_path / "ant.mp4").stat().st_size < (tmp_path / "ant12.gif").stat().st_size / 3
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
