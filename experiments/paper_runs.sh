@@ -46,17 +46,20 @@ four_algos() {  # four_algos ENV GROUP STEPS EVAL_FREQ EVAL_EPISODES: rpmat, mat
 spread() { four_algos spread spread "${SPREAD_STEPS:-100000}" 10000 16; }  # MPE simple_spread
 ant() { four_algos ant8x1 ant "${ANT_STEPS:-100000}" 20000 3; }           # MA-MuJoCo Ant 8x1
 
-memory() {  # role memory: window vs recurrent, order game with 8-step episodes, reveal="first", seed 0
-    local h algo
-    for h in 2 4 8; do
-        for algo in rpmat rpmat_recurrent; do
-            [ "$h" = 8 ] && [ "$algo" = rpmat_recurrent ] && continue  # = the window when H >= T
-            done_already "$LOGS/memory/h$h/$algo" 0 order_game && continue
-            "$PY" train.py --algo "$algo" --env order_game -n 60000 --seed 0 --no-progress -f "$LOGS/memory/h$h" \
-                --eval-freq 5000 --eval-episodes 32 --save-freq 0 --hyperparams "policy_kwargs:dict(history_len=$h)" \
-                --env-kwargs n_agents:2 n_symbols:4 episode_length:8 reveal:first > /dev/null
+memory() {  # role memory, window vs recurrent (issue 13): reveal="first", 3 seeds, two order games
+    local task algo seed group
+    for task in "n2_T8 2 4 8 60000" "n3_k3_T4 3 3 4 100000"; do
+        set -- $task  # group, n_agents, n_symbols, episode_length, steps
+        group=memory/$1
+        for seed in $SEEDS; do
+            for algo in rpmat rpmat_recurrent; do
+                done_already "$LOGS/$group/$algo" "$seed" order_game && continue
+                "$PY" train.py --algo "$algo" --env order_game -n "$5" --seed "$seed" --no-progress \
+                    -f "$LOGS/$group" --eval-freq 5000 --eval-episodes 32 --save-freq 0 \
+                    --env-kwargs n_agents:"$2" n_symbols:"$3" episode_length:"$4" reveal:first > /dev/null
+            done
         done
-        "$PY" evaluate.py --report "$LOGS/memory/h$h"/* --out "results/role_memory/h$h"
+        "$PY" evaluate.py --report "$LOGS/$group"/* --out "results/role_memory/$1"
     done
 }
 
