@@ -22,7 +22,7 @@ import numpy as np
 import torch as th
 
 from envs.order_game import expected_rewards
-from sb3_rpmat import credit, experiment, orders, report
+from sb3_rpmat import credit, credit_report, experiment, orders, report
 from sb3_rpmat.experiment import ExperimentError
 
 
@@ -120,7 +120,7 @@ def run(args: argparse.Namespace) -> dict:
             raise ExperimentError(f"--credit: {exc}") from None
         out = Path(args.credit_out) if args.credit_out else run.checkpoint.parent
         seed = f", training seed {run.config['seed']}" if run.config.get("seed") is not None else ""
-        files = credit.save_credit_study(study, out, title=f"{run.algo or ''} {run.env}{seed}".strip())
+        files = credit_report.save_credit_study(study, out, title=f"{run.algo or ''} {run.env}{seed}".strip())
         print(study.markdown())
         print("credit study: " + ", ".join(str(p) for p in files.values()))
         result["credit"] = study

@@ -13,7 +13,7 @@ import pytest
 import torch as th
 from scipy.stats import spearmanr
 
-from sb3_rpmat import credit, experiment
+from sb3_rpmat import credit, credit_report, credit_stats, experiment
 from sb3_rpmat.presets import make_model
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -98,9 +98,9 @@ def test_spearman_is_plus_one_when_monotone_and_minus_one_when_reversed():
     contributions = rng.random((60, 4))
     contributions[7, 3] = np.nan  # a dead agent is left out
     for scores, sign in ((np.exp(contributions), 1.0), (1.0 / (1.0 + contributions**3), -1.0)):
-        rho, low, high = credit.spearman_with_ci(scores, contributions, n_boot=200)
+        rho, low, high = credit_stats.spearman_with_ci(scores, contributions, n_boot=200)
         assert rho == pytest.approx(sign) and low == pytest.approx(sign) and high == pytest.approx(sign)
-    summary = credit.summarize(np.exp(contributions), contributions, np.zeros((60, 4), int), n_boot=50)
+    summary = credit_stats.summarize(np.exp(contributions), contributions, np.zeros((60, 4), int), n_boot=50)
     assert summary["spearman"] == pytest.approx(1.0) and summary["n_agent_steps"] == 239
 
 
@@ -110,7 +110,7 @@ def test_bootstrap_ci_contains_the_estimate_and_shrinks_with_more_steps():
     for n_steps in (40, 1000):
         contributions = rng.random((n_steps, 4))
         scores = contributions + rng.normal(0.0, 0.3, contributions.shape)
-        rho, low, high = credit.spearman_with_ci(scores, contributions, n_boot=500, seed=3)
+        rho, low, high = credit_stats.spearman_with_ci(scores, contributions, n_boot=500, seed=3)
         assert rho == pytest.approx(spearmanr(scores.ravel(), contributions.ravel()).statistic)
         assert low < rho < high
         widths.append(high - low)
@@ -122,7 +122,7 @@ def test_per_role_means_are_min_max_normalised():
     groups = rng.integers(3, size=(80, 2))
     scores = rng.random((80, 2)) + groups  # role 2 scores highest and contributes most
     contributions = 0.1 * (rng.random((80, 2)) + 2 * groups)
-    summary = credit.summarize(scores, contributions, groups, n_boot=50)
+    summary = credit_stats.summarize(scores, contributions, groups, n_boot=50)
     norm = (contributions - contributions.min()) / (contributions.max() - contributions.min())
     norm_s = (scores - scores.min()) / (scores.max() - scores.min())  # each quantity with its own min and max
     rows = {row["group"]: row for row in summary["groups"]}
@@ -149,38 +149,39 @@ def _role_study(seed: int, n_roles: int = 5, n_episodes: int = 40, length: int =
 def test_role_correlation_is_one_with_a_tight_ci_when_higher_roles_score_and_contribute_more():
     scores, contributions, groups, episodes = _role_study(0)
     scores[3, 1] = contributions[3, 1] = np.nan  # a dead agent is left out
-    summary = credit.summarize(scores, contributions, groups, n_boot=500, episodes=episodes)
+    summary = credit_stats.summarize(scores, contributions, groups, n_boot=500, episodes=episodes)
     assert summary["group_spearman"] == pytest.approx(1.0)
     assert summary["group_ci"] == pytest.approx([1.0, 1.0]) and summary["group_boot_valid"] == 1.0
     assert summary["n_boot_episodes"] == 40
-    reversed_rho, low, high, _ = credit.role_spearman_with_ci(scores, -contributions, groups, episodes, n_boot=200)
+    reversed_rho, low, high, _ = credit_stats.role_spearman_with_ci(scores, -contributions, groups, episodes,
+                                                                    n_boot=200)
     assert reversed_rho == pytest.approx(-1.0) and low == pytest.approx(-1.0) and high == pytest.approx(-1.0)
 
 
 @pytest.mark.parametrize("seed", range(5))
 def test_role_ci_contains_zero_and_is_wide_when_contributions_ignore_the_role(seed):
     scores, contributions, groups, episodes = _role_study(seed, shuffle=True)
-    rho, low, high, valid = credit.role_spearman_with_ci(scores, contributions, groups, episodes, n_boot=1000)
+    rho, low, high, valid = credit_stats.role_spearman_with_ci(scores, contributions, groups, episodes, n_boot=1000)
     assert low < 0 < high and high - low > 1.0 and low <= rho <= high
     assert valid > 0.99
 
 
 def test_role_bootstrap_resamples_whole_episodes():
     scores, contributions, groups, episodes = _role_study(1, n_roles=4, shuffle=True)  # an interval of some width
-    base = credit.role_spearman_with_ci(scores, contributions, groups, episodes, n_boot=400, seed=7)
+    base = credit_stats.role_spearman_with_ci(scores, contributions, groups, episodes, n_boot=400, seed=7)
     # every episode's steps repeated 5 times within the same episode: the same episodes, the same role means,
     # the same resamples, so the same estimate and interval (a bootstrap over steps would narrow it)
     order = np.argsort(np.repeat(np.arange(len(episodes)), 5), kind="stable")
     repeat = [np.repeat(a, 5, axis=0)[order] for a in (scores, contributions, groups, episodes)]
-    assert credit.role_spearman_with_ci(*repeat, n_boot=400, seed=7) == pytest.approx(base)
-    as_steps = credit.role_spearman_with_ci(*repeat[:3], np.arange(len(repeat[3])), n_boot=400, seed=7)
+    assert credit_stats.role_spearman_with_ci(*repeat, n_boot=400, seed=7) == pytest.approx(base)
+    as_steps = credit_stats.role_spearman_with_ci(*repeat[:3], np.arange(len(repeat[3])), n_boot=400, seed=7)
     assert as_steps[2] - as_steps[1] < base[2] - base[1]
 
 
 def test_role_correlation_needs_two_roles():
     scores, contributions, _, episodes = _role_study(2)
-    rho, low, high, valid = credit.role_spearman_with_ci(scores, contributions, np.zeros_like(scores, int),
-                                                         episodes, n_boot=50)
+    rho, low, high, valid = credit_stats.role_spearman_with_ci(scores, contributions, np.zeros_like(scores, int),
+                                                               episodes, n_boot=50)
     assert np.isnan([rho, low, high]).all() and valid == 0.0
 
 
@@ -189,12 +190,12 @@ def test_leader_share_per_role():
     leaders = rng.integers(3, size=60)
     groups = np.where(np.arange(3)[None, :] == leaders[:, None], 7, rng.integers(2, size=(60, 3)))  # leader: role 7
     leaders[:10] = -1  # unknown leader: left out of the share
-    table = credit.role_table(rng.random((60, 3)), rng.random((60, 3)), groups, np.arange(60) // 4, leaders)
+    table = credit_stats.role_table(rng.random((60, 3)), rng.random((60, 3)), groups, np.arange(60) // 4, leaders)
     shares = {row["group"]: row["leader_share"] for row in table}
     assert shares[7] == 1.0 and shares[0] == 0.0 and shares[1] == 0.0
     assert {row["group"]: row["episodes"] for row in table}[7] == 15
-    assert all(row["leader_share"] is None for row in credit.role_table(*(rng.random((8, 2)),) * 2,
-                                                                        np.zeros((8, 2), int), np.arange(8)))
+    assert all(row["leader_share"] is None for row in credit_stats.role_table(*(rng.random((8, 2)),) * 2,
+                                                                              np.zeros((8, 2), int), np.arange(8)))
 
 
 def test_table_roles_are_the_argmax_roles_counted_and_episodes_are_numbered(tmp_path):
@@ -210,7 +211,7 @@ def test_table_roles_are_the_argmax_roles_counted_and_episodes_are_numbered(tmp_
     for e in range(6):
         assert len(set(study.leaders[study.episodes == e])) == 1
     assert study.summary["n_boot_episodes"] == 6
-    path = credit.write_role_table(study, tmp_path / "credit.csv")
+    path = credit_report.write_role_table(study, tmp_path / "credit.csv")
     with open(path) as fh:
         rows = list(csv.DictReader(fh))
     assert [int(r["role"]) for r in rows] == sorted(table) and [int(r["count"]) for r in rows] == list(
@@ -229,7 +230,7 @@ def test_every_learned_order_preset(algo, tmp_path):
     assert study.group_by == ("agent" if algo == "pmat" else "role")
     if algo == "rpmat_fix":  # the role vectors are the agent ids
         np.testing.assert_array_equal(study.groups, np.broadcast_to(np.arange(3), study.groups.shape))
-    paths = credit.save_credit_study(study, tmp_path, title=algo)
+    paths = credit_report.save_credit_study(study, tmp_path, title=algo)
     assert paths["png"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
