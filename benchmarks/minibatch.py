@@ -17,6 +17,7 @@ steps (one GRU pass per chunk); with the window every sample reruns the GRU over
 
     python benchmarks/minibatch.py              # 100 / 400 / 1000 / 4000 samples; ~2 min
     python benchmarks/minibatch.py --quick      # 2 rounds
+    python benchmarks/minibatch.py --algos rpmat_recurrent mat --sizes 100 400 --chunk-lens 1 2 4 --clock cpu
 
 Writes ``benchmarks/results/minibatch.json`` (``--clock cpu``: ``minibatch_cpu.json``). Target
 (role memory issue): an rpmat_recurrent minibatch of 100 in <= 1.3x the mat preset's time.
@@ -38,10 +39,16 @@ from sb3_rpmat import make_model
 
 
 def build(algo: str, args: argparse.Namespace, device: th.device, rollout: int):
-    """A model whose rollout buffer holds ``rollout`` samples of its own, after one untimed update."""
+    """A model whose rollout buffer holds ``rollout`` samples of its own, after one untimed update.
+
+    ``algo`` may carry a chunk length, ``rpmat_recurrent@4``: the preset with ``history_len=4``
+    (the recurrent memory's training chunks, i.e. how many steps the GRU's gradient goes back).
+    """
     venv = DummyVecEnv([lambda: envs.make_env(args.env)] * args.n_envs)
-    model = make_model(algo, venv, seed=args.seed, device=device, n_steps=rollout // args.n_envs,
-                       batch_size=max(args.sizes), n_epochs=1)
+    preset, _, chunk = algo.partition("@")
+    policy_kwargs = {"history_len": int(chunk)} if chunk else None
+    model = make_model(preset, venv, policy_kwargs=policy_kwargs, seed=args.seed, device=device,
+                       n_steps=rollout // args.n_envs, batch_size=max(args.sizes), n_epochs=1)
     model.learn(rollout)
     return model
 
@@ -49,6 +56,7 @@ def build(algo: str, args: argparse.Namespace, device: th.device, rollout: int):
 def main(args: argparse.Namespace) -> dict[str, Any]:
     device = setup(args)
     rounds = 2 if args.quick else args.rounds
+    args.algos = args.algos + [f"rpmat_recurrent@{c}" for c in args.chunk_lens]
     rollout = max(args.sizes)
     if rollout % args.n_envs:
         raise SystemExit(f"the largest size ({rollout}) must be a multiple of --n-envs ({args.n_envs})")
@@ -104,6 +112,8 @@ if __name__ == "__main__":
     p.add_argument("--algos", nargs="+", default=["rpmat", "rpmat_recurrent", "mat", "mappo"],
                    help="presets; the ratio is against mappo")
     p.add_argument("--sizes", nargs="+", type=int, default=[100, 400, 1000, 4000], help="samples per minibatch")
+    p.add_argument("--chunk-lens", nargs="*", type=int, default=[],
+                   help="also rpmat_recurrent with these training chunk lengths (history_len; the preset's is 8)")
     p.add_argument("--n-envs", type=int, default=8, help="DummyVecEnv size (the rollout is max(sizes) samples)")
     p.add_argument("--rounds", type=int, default=7, help="interleaved rounds (medians over them)")
     p.add_argument("--clock", choices=sorted(CLOCKS), default="wall",
