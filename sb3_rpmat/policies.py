@@ -324,6 +324,7 @@ class RPMATPolicy(ActorCriticPolicy):
         order: th.Tensor,
         memory: RoleBatch | RoleMemory | None,
         role_noise: th.Tensor | None = None,
+        order_entropy_grad: bool = True,
     ) -> EvalOutput:
         """Re-score stored steps in their stored order, replaying the stored role noise.
 
@@ -332,6 +333,9 @@ class RPMATPolicy(ActorCriticPolicy):
         :param memory: the minibatch's role memory (``RPMATRolloutSamples.role_memory``; an acting
             memory also works, without gradients into the GRU)
         :param role_noise: the stored Gumbel noise (or random roles)
+        :param order_entropy_grad: ``False``: the order entropy is a diagnostic only, computed
+            without a graph (RPMAT with ``order_ent_coef=0``; for n = 8 its backward was ~1 ms of a
+            minibatch of 100)
         """
         o_hat, values, _, role, _, scores = self._encode(obs, memory, role_noise, sample=False)
         log_prob, entropy = self.decoder.evaluate(o_hat, order, actions, obs["action_mask"])
@@ -340,7 +344,8 @@ class RPMATPolicy(ActorCriticPolicy):
             order_log_prob = order_entropy = o_hat.new_zeros(o_hat.shape[0])
         else:
             order_log_prob = dist.log_prob(order)
-            order_entropy = dist.entropy(order)
+            with th.set_grad_enabled(th.is_grad_enabled() and order_entropy_grad):
+                order_entropy = dist.entropy(order)
         return EvalOutput(values, log_prob, entropy, order_log_prob, order_entropy, role, scores)
 
     @th.no_grad()

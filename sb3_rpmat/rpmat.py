@@ -178,7 +178,7 @@ class RPMAT(RolloutMixin, PPO):
         """
         policy = self.policy
         ev = policy.evaluate(batch.observations, batch.actions, batch.orders, batch.role_memory,
-                             role_noise=batch.role_noise)
+                             role_noise=batch.role_noise, order_entropy_grad=self.order_ent_coef != 0)
         alive = batch.observations["alive"]  # (B, n)
         n_alive = alive.sum().clamp_min(1.0)
         adv = batch.agent_advantages  # (B, n)

@@ -245,6 +245,24 @@ def test_rank_loss_reaches_rgca_and_role_encoder_role_losses_reach_role_encoder(
         assert _grad_norm(policy.scorer) == 0 and _grad_norm(policy.decoder) == 0
 
 
+def test_order_entropy_enters_the_graph_only_with_its_coefficient():
+    """``order_ent_coef=0`` (the default): the order entropy is logged, computed without a graph
+    (the same number); with a coefficient its gradient reaches the scorer."""
+    model = small_model("rpmat")
+    model.learn(32)
+    batch = next(model.rollout_buffer.get(32))
+    values = {}
+    for coef in (0.0, 0.5):
+        model.order_ent_coef = coef
+        losses = model.compute_losses(batch, 0.2, None, 0.2)
+        values[coef] = float(losses["order_entropy"])
+        assert losses["order_entropy"].requires_grad == (coef != 0)
+    model.policy.zero_grad()
+    (-losses["order_entropy"]).backward()
+    assert _grad_norm(model.policy.scorer) > 0
+    assert values[0.0] == values[0.5]
+
+
 @pytest.mark.parametrize("preset,has_rank,has_roles", [
     ("mat", False, False), ("mat_random", False, False), ("pmat", True, False),
     ("rpmat_fix", True, False), ("rpmat_random", True, False), ("rpmat", True, True),
