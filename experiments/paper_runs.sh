@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The runs behind the README's results section (issue 6), with the budgets this 2-core
 # machine allowed. Run folders land in ${LOGS:-logs/paper}/<algo>/<env>_<k>/; the report and
-# order statistics are built at the end. Usage: bash experiments/paper_runs.sh [order|spread|ant|memory|report]
+# order statistics are built at the end. Usage: bash experiments/paper_runs.sh [order|spread|ant|halfcheetah|memory|report]
 set -euo pipefail
 cd "${CODE:-$(dirname "$0")/..}"   # CODE: run a frozen checkout (e.g. a git worktree) of the code
 PY=${PY:-.venv/bin/python}
@@ -33,18 +33,21 @@ order() {  # order game, k=4, T=4, both reveal modes (or REVEALS); n=2 (40k env 
     done
 }
 
-four_algos() {  # four_algos ENV GROUP STEPS EVAL_FREQ EVAL_EPISODES: rpmat, mat, pmat, mappo per seed
+four_algos() {  # four_algos ENV GROUP STEPS EVAL_FREQ EVAL_EPISODES [SAVE_FREQ]: ALGOS per seed
     for seed in $SEEDS; do
         for algo in $ALGOS; do
             done_already "$LOGS/$2/$algo" "$seed" "$1" && continue
             "$PY" train.py --algo "$algo" --env "$1" -n "$3" --seed "$seed" --no-progress \
-                -f "$LOGS/$2" --eval-freq "$4" --eval-episodes "$5" --save-freq 0 > /dev/null
+                -f "$LOGS/$2" --eval-freq "$4" --eval-episodes "$5" --save-freq "${6:-0}" > /dev/null
         done
     done
 }
 
 spread() { four_algos spread spread "${SPREAD_STEPS:-100000}" 10000 16; }  # MPE simple_spread
 ant() { four_algos ant8x1 ant "${ANT_STEPS:-100000}" 20000 3; }           # MA-MuJoCo Ant 8x1
+# MA-MuJoCo HalfCheetah 6x1 (issue 15), the paper's protocol: 1M steps, 5 episodes every 50k,
+# a checkpoint every 100k (a stopped run resumes: train.py -i <run>/rl_model_<k>_steps.zip -n 1000000)
+halfcheetah() { four_algos halfcheetah6x1 halfcheetah "${HC_STEPS:-1000000}" 50000 5 100000; }
 
 memory() {  # role memory, window vs recurrent (issue 13): reveal="first", 3 seeds, two order games
     local task algo seed group
@@ -64,7 +67,7 @@ memory() {  # role memory, window vs recurrent (issue 13): reveal="first", 3 see
 }
 
 report() {
-    for group in order_first order_always order_first_n4 order_always_n4 spread ant; do
+    for group in order_first order_always order_first_n4 order_always_n4 spread ant halfcheetah; do
         [ -d "$LOGS/$group" ] || continue
         "$PY" evaluate.py --report "$LOGS/$group"/* --out "results/$group"
     done
