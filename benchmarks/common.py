@@ -47,7 +47,7 @@ def parser(description: str) -> argparse.ArgumentParser:
 
 
 def preset(spec: str) -> tuple[str, dict[str, Any]]:
-    """``"rpmat_recurrent:history_len=2"`` -> ``("rpmat_recurrent", {"history_len": 2})``: a preset
+    """``"rpmat:history_len=2"`` -> ``("rpmat", {"history_len": 2})``: a preset
     name and policy keyword arguments over its defaults (integers, floats or strings)."""
     name, _, rest = spec.partition(":")
     kwargs: dict[str, Any] = {}

@@ -167,7 +167,7 @@ def memory_comparison(agents: list[int], device: th.device, rounds: int) -> list
     rows = []
     for n in agents:
         variants, setups = {}, {}
-        for algo in ("rpmat", "rpmat_recurrent"):
+        for algo in ("rpmat_window", "rpmat"):
             policy = build(algo, n, device)
             obs = observations(n, 8, device)
             memory = full_history(policy, obs)
@@ -184,9 +184,9 @@ def memory_comparison(agents: list[int], device: th.device, rounds: int) -> list
             variants[algo] = run
         times = interleaved(variants, rounds, calls=2)
         rows.append({"n_agents": n, "batch": 8,
-                     "window ms": float(np.median(times["rpmat"])) * 1e3,
-                     "recurrent ms": float(np.median(times["rpmat_recurrent"])) * 1e3,
-                     "recurrent / window": median_ratio(times["rpmat_recurrent"], times["rpmat"])})
+                     "window ms": float(np.median(times["rpmat_window"])) * 1e3,
+                     "recurrent ms": float(np.median(times["rpmat"])) * 1e3,
+                     "recurrent / window": median_ratio(times["rpmat"], times["rpmat_window"])})
     return rows
 
 
@@ -233,7 +233,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
             times = interleaved({m: act_fn(policy, m, obs, memory, device) for m in MODES}, rounds, calls)
         for mode in MODES:
             samples[(algo, n, batch, mode)] = times[mode]
-        if algo in ("rpmat", "rpmat_recurrent") and batch == 8:
+        if algo in ("rpmat_window", "rpmat") and batch == 8:
             breakdown[f"{algo} n={n}"] = parts(policy, obs, memory, device, max(3, rounds // 2))
             with policy.decoder.fixed_weights():
                 step_times = interleaved({m: step_fn(policy, m, obs, memory, device) for m in MODES},
@@ -274,7 +274,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
         print(f"  decoder generate(), batch 8, {key}: top-level tensor ops per position: "
               + ", ".join(f"{m} {v:.1f}" for m, v in d.items()))
     memory = []
-    if {"rpmat", "rpmat_recurrent"} <= set(args.algos):
+    if {"rpmat_window", "rpmat"} <= set(args.algos):
         memory = memory_comparison(args.agents, device, rounds)
         for row in memory:
             print(f"  role memory, rollout step (advance_memory + act), n={row['n_agents']}, batch 8: window "
@@ -285,7 +285,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
     def ratio(algo: str, n: int, batch: int = 8) -> float:
         return median_ratio(samples[(algo, n, batch, "cache")], samples[(algo, n, batch, "recompute")])
 
-    for algo in ("rpmat", "rpmat_recurrent"):
+    for algo in ("rpmat_window", "rpmat"):
         if (algo, 8, 8, "cache") in samples:
             targets.append(check(f"{algo} cache/recompute, n=8, batch 8", ratio(algo, 8), 0.6))
         if (algo, 32, 8, "cache") in samples:
@@ -302,7 +302,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
 
 if __name__ == "__main__":
     p = parser(__doc__.splitlines()[0])
-    p.add_argument("--algos", nargs="+", default=["rpmat", "rpmat_recurrent", "mat"],
+    p.add_argument("--algos", nargs="+", default=["rpmat_window", "rpmat", "mat"],
                    help="presets (sb3_rpmat.presets.ALGOS)")
     p.add_argument("--agents", nargs="+", type=int, default=[8, 32], help="numbers of agents")
     p.add_argument("--batches", nargs="+", type=int, default=[8, 40], help="batch sizes (envs per call)")

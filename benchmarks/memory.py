@@ -125,7 +125,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
 
 if __name__ == "__main__":
     p = parser(__doc__.splitlines()[0])
-    p.add_argument("--algos", nargs="+", default=["rpmat", "rpmat_recurrent", "mat", "mappo"],
+    p.add_argument("--algos", nargs="+", default=["rpmat_window", "rpmat", "mat", "mappo"],
                    help="presets; ratios against the last")
     p.add_argument("--n-envs", type=int, default=8, help="DummyVecEnv size")
     p.add_argument("--n-steps", type=int, default=100, help="rollout steps per env")

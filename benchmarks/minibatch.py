@@ -1,6 +1,6 @@
 """Minibatch size: one update (loss forward, backward, grad clip, Adam step) at several minibatch sizes.
 
-rpmat, rpmat_recurrent, mat and mappo at ant8x1's sizes (n = 8 agents, obs 40, n_embd 64, 1 block, 1 head).
+rpmat (recurrent role memory), rpmat_window, mat and mappo at ant8x1's sizes (n = 8 agents, obs 40, n_embd 64, 1 block, 1 head).
 Each model collects one rollout as large as the largest minibatch (8 envs x 500 steps = 4000
 joint env steps of ant8x1 in a ``DummyVecEnv``) and trains on it once, untimed; then every
 (algorithm, size) pair takes turns in interleaved rounds, each timing one minibatch update drawn
@@ -17,10 +17,10 @@ steps (one GRU pass per chunk); with the window every sample reruns the GRU over
 
     python benchmarks/minibatch.py              # 100 / 400 / 1000 / 4000 samples; ~2 min
     python benchmarks/minibatch.py --quick      # 2 rounds
-    python benchmarks/minibatch.py --algos rpmat_recurrent mat --sizes 100 400 --chunk-lens 1 2 4 --clock cpu
+    python benchmarks/minibatch.py --algos rpmat mat --sizes 100 400 --chunk-lens 1 2 4 --clock cpu
 
 Writes ``benchmarks/results/minibatch.json`` (``--clock cpu``: ``minibatch_cpu.json``). Target
-(role memory issue): an rpmat_recurrent minibatch of 100 in <= 1.3x the mat preset's time.
+(role memory issue): an rpmat minibatch of 100 in <= 1.3x the mat preset's time.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ from sb3_rpmat import make_model
 def build(algo: str, args: argparse.Namespace, device: th.device, rollout: int):
     """A model whose rollout buffer holds ``rollout`` samples of its own, after one untimed update.
 
-    ``algo`` may carry a chunk length, ``rpmat_recurrent@4``: the preset with ``history_len=4``
+    ``algo`` may carry a chunk length, ``rpmat@4``: the preset with ``history_len=4``
     (the recurrent memory's training chunks, i.e. how many steps the GRU's gradient goes back).
     """
     venv = DummyVecEnv([lambda: envs.make_env(args.env)] * args.n_envs)
@@ -56,7 +56,7 @@ def build(algo: str, args: argparse.Namespace, device: th.device, rollout: int):
 def main(args: argparse.Namespace) -> dict[str, Any]:
     device = setup(args)
     rounds = 2 if args.quick else args.rounds
-    args.algos = args.algos + [f"rpmat_recurrent@{c}" for c in args.chunk_lens]
+    args.algos = args.algos + [f"rpmat@{c}" for c in args.chunk_lens]
     rollout = max(args.sizes)
     if rollout % args.n_envs:
         raise SystemExit(f"the largest size ({rollout}) must be a multiple of --n-envs ({args.n_envs})")
@@ -93,10 +93,10 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
     print_table(rows, extra=("ms / 100 samples", "epoch s", f"vs {smallest}"))
     targets = []
     if "mat" in models:
-        for algo in ("rpmat", "rpmat_recurrent"):
+        for algo in ("rpmat_window", "rpmat"):
             if algo in models:
                 ratio = median_ratio(times[(algo, smallest)], times[("mat", smallest)])
-                if algo == "rpmat_recurrent":
+                if algo == "rpmat":
                     targets.append(check(f"{algo} / mat, minibatch of {smallest}", ratio, 1.3))
                 else:
                     print(f"  {algo} / mat, minibatch of {smallest}: {ratio:.3f}")
@@ -109,11 +109,11 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
 if __name__ == "__main__":
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--env", default="ant8x1", help="registered env (envs.list_envs())")
-    p.add_argument("--algos", nargs="+", default=["rpmat", "rpmat_recurrent", "mat", "mappo"],
+    p.add_argument("--algos", nargs="+", default=["rpmat_window", "rpmat", "mat", "mappo"],
                    help="presets; the ratio is against mappo")
     p.add_argument("--sizes", nargs="+", type=int, default=[100, 400, 1000, 4000], help="samples per minibatch")
     p.add_argument("--chunk-lens", nargs="*", type=int, default=[],
-                   help="also rpmat_recurrent with these training chunk lengths (history_len; the preset's is 8)")
+                   help="also rpmat with these training chunk lengths (history_len; the preset's is 8)")
     p.add_argument("--n-envs", type=int, default=8, help="DummyVecEnv size (the rollout is max(sizes) samples)")
     p.add_argument("--rounds", type=int, default=7, help="interleaved rounds (medians over them)")
     p.add_argument("--clock", choices=sorted(CLOCKS), default="wall",

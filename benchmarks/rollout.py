@@ -164,7 +164,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
                     row["policy %"] = 100 * shares.get("policy", 0.0)
                     row["env %"] = 100 * shares.get("env.step", 0.0)
         for label in rates:
-            if label.split(" [")[0] in ("rpmat", "rpmat_recurrent"):
+            if label.split(" [")[0] in ("rpmat_window", "rpmat"):
                 targets.append(check(f"{label} rollout / raw env-steps/s (n_envs={n_envs})",
                                      median_ratio(np.asarray(rates[label]), raw), 0.7, at_least=True))
     raw_env.close()
@@ -181,7 +181,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
 if __name__ == "__main__":
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--env", default="ant8x1", help="registered env (envs.list_envs())")
-    p.add_argument("--algos", nargs="+", default=["rpmat", "rpmat_recurrent", "mappo"],
+    p.add_argument("--algos", nargs="+", default=["rpmat_window", "rpmat", "mappo"],
                    help="presets whose rollouts are timed")
     p.add_argument("--n-envs", nargs="+", type=int, default=[8, 16, 32, 40],
                    help="vec env sizes (40: MAT's MuJoCo setting)")

@@ -207,7 +207,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
         print(f"  {algo} minibatch, forward+backward per network (ms): "
               + ", ".join(f"{k} {v:.2f}" for k, v in d.items()))
     targets = []
-    for algo in ("rpmat", "rpmat_recurrent"):
+    for algo in ("rpmat_window", "rpmat"):
         if algo in models and base == "mappo":
             targets.append(check(f"{algo} env-steps/s / mappo env-steps/s",
                                  median_ratio(rollout / np.asarray(walls[algo]), rollout / np.asarray(walls["mappo"])),
@@ -223,7 +223,7 @@ if __name__ == "__main__":
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--env", default="ant8x1", help="registered env (envs.list_envs())")
     p.add_argument("--algos", nargs="+",
-                   default=["rpmat", "rpmat_recurrent", "rpmat_recurrent:history_len=2", "mat", "mappo"],
+                   default=["rpmat_window", "rpmat", "rpmat:history_len=2", "mat", "mappo"],
                    help="presets, optionally with policy kwargs (NAME:key=value,...); the ratio is against mappo")
     p.add_argument("--n-envs", type=int, default=8, help="DummyVecEnv size")
     p.add_argument("--n-steps", type=int, default=100, help="rollout steps per env")

@@ -55,7 +55,7 @@ memory() {  # role memory, window vs recurrent (issue 13): reveal="first", 3 see
         set -- $task  # group, n_agents, n_symbols, episode_length, steps
         group=memory/$1
         for seed in $SEEDS; do
-            for algo in rpmat rpmat_recurrent; do
+            for algo in rpmat_window rpmat; do
                 done_already "$LOGS/$group/$algo" "$seed" order_game && continue
                 "$PY" train.py --algo "$algo" --env order_game -n "$5" --seed "$seed" --no-progress \
                     -f "$LOGS/$group" --eval-freq 5000 --eval-episodes 32 --save-freq 0 \

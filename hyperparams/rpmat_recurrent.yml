@@ -1,4 +1,3 @@
-# RPMAT with the role encoder's GRU state carried through the episode (role_memory="recurrent",
-# set by the preset): one GRU step per env step instead of a rerun over the history_len window.
-# Everything else is RPMAT's.
+# rpmat_recurrent = rpmat (the recurrent role memory is rpmat's own since the training-cost issue);
+# the name stays for older run folders. Everything is RPMAT's.
 inherit: rpmat

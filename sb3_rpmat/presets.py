@@ -7,20 +7,26 @@ variants of the transformer are settings of the same :class:`~sb3_rpmat.policies
 =============== =========== =========== ========================================================
 name            order       roles       paper
 =============== =========== =========== ========================================================
-rpmat           learned     learned     RPMAT (role encoder + RGCA + Plackett-Luce)
-rpmat_recurrent learned     learned     RPMAT, the role GRU's state carried through the episode
+rpmat           learned     learned     RPMAT (role encoder + RGCA + Plackett-Luce); the role GRU's
+                                        state is carried through the episode (recurrent memory)
+rpmat_window    learned     learned     RPMAT whose role GRU reruns over the last ``history_len``
+                                        observations at every step (the window memory)
 pmat            learned     none        PMAT: scores from the observation encoding only
 rpmat_fix       learned     agent_id    RPMAT-Fix: static one-hot ids as role vectors
 rpmat_random    learned     random      RPMAT-Random: random role vectors every step
 mat             fixed       none        MAT: agents act in index order
 mat_random      random      none        MAT-Random: a uniformly random order every step
 =============== =========== =========== ========================================================
+
+``rpmat_recurrent`` is the name ``rpmat`` had while the window memory was the default; it stays so
+that older run folders load. The role memory is set explicitly by these presets (the policy's own
+default stays ``"window"``, so that checkpoints saved before the switch load as they were trained).
 """
 
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from stable_baselines3.common.base_class import BaseAlgorithm
@@ -37,6 +43,7 @@ class AlgoSpec:
     :param algo_kwargs: algorithm keyword arguments that define the variant
     :param learns_order: whether the order comes from the policy (for ``evaluate.py --orders``)
     :param description: one line for listings
+    :param alias_of: the preset this is another name of (kept for older run folders), else ``None``
     """
 
     algo: str
@@ -45,6 +52,7 @@ class AlgoSpec:
     algo_kwargs: dict[str, Any] = field(default_factory=dict)
     learns_order: bool = False
     description: str = ""
+    alias_of: str | None = None
 
     @staticmethod
     def _load(path: str) -> Any:
@@ -63,11 +71,11 @@ class AlgoSpec:
 _TRANSFORMER: dict[str, Any] = dict(algo="sb3_rpmat.rpmat:RPMAT", policy="sb3_rpmat.policies:RPMATPolicy")
 
 ALGOS: dict[str, AlgoSpec] = {
-    "rpmat": AlgoSpec(**_TRANSFORMER, policy_kwargs=dict(order="learned", roles="learned"), learns_order=True,
-                      description="RPMAT: role encoder + RGCA priority + Plackett-Luce order"),
-    "rpmat_recurrent": AlgoSpec(**_TRANSFORMER, policy_kwargs=dict(order="learned", roles="learned",
-                                                                   role_memory="recurrent"), learns_order=True,
-                                description="RPMAT with a recurrent role memory (one GRU step per env step)"),
+    "rpmat": AlgoSpec(**_TRANSFORMER, policy_kwargs=dict(order="learned", roles="learned", role_memory="recurrent"),
+                      learns_order=True, description="RPMAT: role encoder + RGCA priority + Plackett-Luce order"),
+    "rpmat_window": AlgoSpec(**_TRANSFORMER, policy_kwargs=dict(order="learned", roles="learned", role_memory="window"),
+                             learns_order=True,
+                             description="RPMAT whose role GRU reruns over the last history_len observations"),
     "pmat": AlgoSpec(**_TRANSFORMER, policy_kwargs=dict(order="learned", roles="none"), learns_order=True,
                      description="PMAT: learned order from observation encodings only"),
     "rpmat_fix": AlgoSpec(**_TRANSFORMER, policy_kwargs=dict(order="learned", roles="agent_id"), learns_order=True,
@@ -83,6 +91,8 @@ ALGOS: dict[str, AlgoSpec] = {
     "ippo": AlgoSpec(algo="stable_baselines3:PPO", policy="sb3_rpmat.mappo:IPPOPolicy",
                      description="IPPO: shared actor, decentralized critic on local observations (plain SB3 PPO)"),
 }
+ALGOS["rpmat_recurrent"] = replace(ALGOS["rpmat"], alias_of="rpmat",
+                                   description="= rpmat (its name while the window memory was the default)")
 
 
 def get_spec(name: str) -> AlgoSpec:

@@ -208,7 +208,7 @@ def test_video_gif_of_ant(tmp_path):
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-@pytest.mark.parametrize("algo", ["rpmat", "rpmat_recurrent"])
+@pytest.mark.parametrize("algo", ["rpmat_window", "rpmat"])
 def test_untrained_role_history_does_not_order_by_the_leader_yet(algo, seed):
     """Following the step-0 leader is learned, not built in: RPMAT's role encoder reads the history
     from the start, but untrained its greedy order changes with the step-0 leader in at most a
@@ -220,7 +220,7 @@ def test_untrained_role_history_does_not_order_by_the_leader_yet(algo, seed):
 
 def test_order_follows_the_leader_when_roles_read_the_first_step(monkeypatch):
     """A role encoder that reads the step-0 leader flag, and scores = role 0: the order must follow it."""
-    model = make_model("rpmat", _order_env(reveal="first"), n_steps=8, batch_size=8, seed=3)
+    model = make_model("rpmat_window", _order_env(reveal="first"), n_steps=8, batch_size=8, seed=3)
     policy = model.policy
     flag_column = 4  # one-hot of 4 symbols, then the flag
 

@@ -95,9 +95,9 @@ def test_reveal_always_mappo_reaches_but_cannot_beat_order_blind():
     assert ORDER_BLIND - 0.04 <= score.reward <= ORDER_BLIND + 0.05
 
 
-def test_reveal_first_recurrent_role_memory_learns_it_too():
-    """The carried GRU state (``rpmat_recurrent``; episodes no longer than its training window here)
-    remembers the step-0 flag as the window does."""
-    score = train_and_score("rpmat_recurrent", "first", 60_000)
+def test_reveal_first_window_role_memory_learns_it_too():
+    """The window memory (``rpmat_window``; episodes no longer than its window here) remembers the
+    step-0 flag as the carried GRU state (``rpmat``) does."""
+    score = train_and_score("rpmat_window", "first", 60_000)
     assert score.order_follows_leader is not None and score.order_follows_leader >= 0.75
     assert score.reward >= MEMORYLESS_FIRST + 0.1

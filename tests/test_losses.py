@@ -22,7 +22,7 @@ from sb3_rpmat.nn.role_encoder import RoleEncoder, RoleOutput
 
 SMALL = dict(n_steps=14, batch_size=28, n_epochs=1, learning_rate=1e-3)
 SMALL_POLICY = dict(n_embd=32, history_len=4)
-LEARNED_ORDER = ["rpmat", "rpmat_recurrent", "pmat", "rpmat_fix", "rpmat_random"]
+LEARNED_ORDER = ["rpmat", "rpmat_window", "pmat", "rpmat_fix", "rpmat_random"]
 
 
 def _model(preset: str, env_fn=make_dying_team, n_envs: int = 2, policy_kwargs=None, **kwargs):

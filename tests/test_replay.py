@@ -21,7 +21,7 @@ from sb3_rpmat.common.batched_subproc import BatchedSubprocVecEnv
 from sb3_rpmat.role_memory import RecurrentMemory, WindowMemory
 
 pytestmark = pytest.mark.filterwarnings("ignore:os.fork\\(\\) was called:RuntimeWarning")
-MEMORY_PRESETS = ["rpmat", "rpmat_recurrent"]
+MEMORY_PRESETS = ["rpmat_window", "rpmat"]
 TOL = 1e-5
 # PyTorch's init, not MAT's: MAT's small output gains make the scores nearly independent of the
 # roles at the start, so a stale role history would move the order ratios by less than TOL

@@ -169,7 +169,7 @@ def test_step_runs_is_one_gru_step_of_every_run():
 
 def test_policy_matches_window_mode_until_the_window_slides():
     """Same weights, same observations: both memories give the same role logits for H steps."""
-    window = small_model("rpmat", policy_kwargs=dict(history_len=4))
+    window = small_model("rpmat_window", policy_kwargs=dict(history_len=4))
     carried = small_model("rpmat", policy_kwargs=dict(history_len=4, role_memory="recurrent"))
     carried.policy.load_state_dict(window.policy.state_dict())
     th.manual_seed(3)
@@ -254,3 +254,16 @@ def test_checkpoint_keeps_the_memory_mode(tmp_path):
 def test_unknown_memory_is_refused():
     with pytest.raises(ValueError, match="role_memory must be one of"):
         small_model("rpmat", policy_kwargs=dict(role_memory="lstm"))
+
+
+def test_presets_name_their_memory_and_older_checkpoints_keep_theirs(tmp_path):
+    """``rpmat`` trains the recurrent memory, ``rpmat_window`` the window; ``rpmat_recurrent`` (the
+    old name) is ``rpmat``. A checkpoint saved before the switch has no ``role_memory`` in its policy
+    kwargs: it loads with the window memory it was trained with."""
+    kinds = {name: small_model(name).policy.role_memory for name in ("rpmat", "rpmat_window", "rpmat_recurrent")}
+    assert kinds == {"rpmat": "recurrent", "rpmat_window": "window", "rpmat_recurrent": "recurrent"}
+    old = small_model("rpmat", policy_kwargs=dict(role_memory="window"))
+    old.policy_kwargs.pop("role_memory")  # what an older rpmat zip stored
+    old.save(tmp_path / "old.zip")
+    loaded = RPMAT.load(tmp_path / "old.zip")
+    assert loaded.policy.role_memory == "window"

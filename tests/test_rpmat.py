@@ -177,7 +177,7 @@ def test_acting_reads_the_window_run_that_training_recomputes():
     """The window memory carries one GRU run per window position; acting reads the run of the
     window's length, training reruns the GRU over the window: the same role logits, while the
     window slides and across episode starts (starts at t = 0 and t = 7, window of 3)."""
-    policy = small_model("rpmat", policy_kwargs=dict(history_len=3)).policy
+    policy = small_model("rpmat_window", policy_kwargs=dict(history_len=3)).policy
     th.manual_seed(2)
     steps = th.randn(12, 2, policy.n_agents, policy.obs_dim)  # (time, batch, n, obs_dim)
     starts = th.zeros(12, 2, dtype=th.bool)

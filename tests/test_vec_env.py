@@ -176,7 +176,7 @@ def _replay(env_factory, seed: int, actions: np.ndarray) -> tuple[list, list, li
     return observed, rewards, starts
 
 
-@pytest.mark.parametrize("preset", ["rpmat", "rpmat_recurrent"])
+@pytest.mark.parametrize("preset", ["rpmat_window", "rpmat"])
 @pytest.mark.parametrize("normalize,overlap", [(False, True), (True, True), (False, False)])
 def test_overlapped_rollout_stores_each_envs_own_trajectory(preset, normalize, overlap):
     """With group steps, every env's stored steps are that env's trajectory, and training

@@ -1,2 +1,2 @@
-# RPMAT with the recurrent role memory: RPMAT's space (history_len = truncated BPTT length).
+# rpmat_recurrent = rpmat: RPMAT's space.
 inherit: rpmat

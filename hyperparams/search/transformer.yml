@@ -1,4 +1,4 @@
-# Search space shared by the transformer presets (rpmat, rpmat_recurrent, pmat, rpmat_fix,
+# Search space shared by the transformer presets (rpmat, rpmat_window, pmat, rpmat_fix,
 # rpmat_random, mat, mat_random) for `python sweep.py --tune --algo A --env E`: Optuna (Ray Tune's
 # OptunaSearch) samples one point per trial, ASHA stops weak trials on their evaluation returns.
 # Their files say `inherit: transformer` and add their own keys. Not an algorithm.
