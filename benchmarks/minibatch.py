@@ -1,6 +1,7 @@
 """Minibatch size: one update (loss forward, backward, grad clip, Adam step) at several minibatch sizes.
 
-rpmat (recurrent role memory), rpmat_window, mat and mappo at ant8x1's sizes (n = 8 agents, obs 40, n_embd 64, 1 block, 1 head).
+rpmat (recurrent role memory), rpmat_window, mat and mappo at ant8x1's sizes (n = 8 agents, obs 40,
+n_embd 64, 1 block, 1 head).
 Each model collects one rollout as large as the largest minibatch (8 envs x 500 steps = 4000
 joint env steps of ant8x1 in a ``DummyVecEnv``) and trains on it once, untimed; then every
 (algorithm, size) pair takes turns in interleaved rounds, each timing one minibatch update drawn

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Copy what a finished run (its final <env>.zip written) leaves worth committing (evaluations.npz, config.yml, command.txt; no
-# zips) into results/<group>/runs/<algo>_s<seed>/, then rebuild the group's report.
+# zips) into results/<group>/seeds/<algo>_s<seed>/, then rebuild the group's report.
 # Usage: bash experiments/collect_runs.sh GROUP LOGDIR   (LOGDIR holds <algo>/<env>_<k>/ run folders)
 set -euo pipefail
 group=$1 logs=$2
@@ -12,7 +12,7 @@ for run in "$logs"/*/*/; do
     finished+=("$run")
     algo=$(basename "$(dirname "$run")")
     seed=$(sed -n 's/^seed: //p' "$run/config.yml")
-    out=results/$group/runs/${algo}_s$seed
+    out=results/$group/seeds/${algo}_s$seed
     mkdir -p "$out"
     cp "$run/evaluations.npz" "$run/config.yml" "$out/"
     [ -f "$run/command.txt" ] && cp "$run/command.txt" "$out/"
