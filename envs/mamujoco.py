@@ -79,6 +79,11 @@ class MaMuJoCoEnv(MultiAgentMujocoEnv):
 # (with default env options): MaMuJoCoEnv(slice_obs=True) is used for them.
 SLICEABLE = frozenset({"Ant", "HalfCheetah"})
 
+#: Gymnasium MuJoCo tasks whose model has a ``track`` camera (it follows the body's centre of mass);
+#: rendering uses it unless ``camera_id`` / ``camera_name`` is given (the default free camera
+#: stays put, and a running cheetah leaves the picture within seconds).
+TRACK_CAMERA = frozenset({"Ant", "HalfCheetah", "Hopper", "Humanoid", "HumanoidStandup", "Swimmer", "Walker2d"})
+
 
 def _one_joint_per_agent(scenario: str, base_conf: str) -> Callable[[], dict[str, Any]]:
     """A factorization with one agent per joint, from a built-in partition's graph."""
@@ -143,7 +148,8 @@ def make_mamujoco(
         :data:`CUSTOM_PARTITIONS`
     :param agent_obsk: observation depth: 0 = own joints, 1 = plus neighbouring joints, ...
     :param render_mode: ``"rgb_array"``, ``"depth_array"``, ``"human"`` or ``None``
-        (headless rendering needs ``MUJOCO_GL=egl``)
+        (headless rendering needs ``MUJOCO_GL=egl``); the :data:`TRACK_CAMERA` tasks render
+        from their ``track`` camera unless ``camera_id`` / ``camera_name`` is given
     :param fast: build :class:`MaMuJoCoEnv` (``state()`` reuses the step's observation and,
         for the :data:`SLICEABLE` scenarios without ``mujoco_kwargs``, the agents' observations
         are sliced from it: same values, about 1.6x the steps per second on Ant 8x1);
@@ -155,6 +161,8 @@ def make_mamujoco(
     if isinstance(agent_obsk, bool) or not isinstance(agent_obsk, (int, np.integer)) or agent_obsk < 0:
         raise ValueError(f"agent_obsk must be an integer >= 0, got {agent_obsk!r}.")
     _check_mujoco_kwargs(scenario, mujoco_kwargs)
+    if render_mode is not None and scenario in TRACK_CAMERA and not {"camera_id", "camera_name"} & set(mujoco_kwargs):
+        mujoco_kwargs = {**mujoco_kwargs, "camera_name": "track"}
     builder = CUSTOM_PARTITIONS.get((scenario, agent_conf))
     factorization = builder() if builder is not None else None
     try:

@@ -504,3 +504,32 @@ def test_mamujoco_observations_are_standardized_per_agent_as_mat_does() -> None:
     raw.close()
     with pytest.raises(ValueError, match="joint keywords"):
         envs.register_env("_bad_joint", "envs.order_game:make_order_game", joint={"standardise": True})
+
+
+@pytest.mark.parametrize("scenario,conf", [("HalfCheetah", "6x1"), ("Ant", "8x1")])
+def test_rendering_follows_the_body(scenario, conf):
+    """Videos use the model's ``track`` camera: 30 m down the x axis the body is still in the picture,
+    where the free camera (``camera_id=-1``) shows only the floor."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import mujoco
+
+    from envs.mamujoco import make_mamujoco
+
+    def body_pixels(**kwargs) -> int:
+        env = make_mamujoco(scenario, conf, agent_obsk=0, render_mode="rgb_array", **kwargs)
+        try:
+            env.reset(seed=0)
+            env.render()  # the camera is placed at the first frame
+            inner = env.single_agent_env.unwrapped
+            inner.data.qpos[0] += 30.0  # far down the track
+            mujoco.mj_forward(inner.model, inner.data)
+            frame = env.render().astype(int)
+        except Exception as exc:  # no EGL here
+            pytest.skip(f"headless rendering unavailable: {exc}")
+        finally:
+            env.close()
+        # the bodies are orange / brown, the floor black and pale green
+        return int(((frame[..., 0] - frame[..., 2]) > 60).sum())
+
+    assert body_pixels() > 500
+    assert body_pixels(camera_id=-1) < 50
