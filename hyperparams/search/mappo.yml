@@ -9,6 +9,16 @@ default:
   rollout: {choice: ["8x128", "8x256", "16x256"]}
   minibatches: {choice: [4, 16, 32]}
 
+# MA-MuJoCo: HARL's tuned MAPPO for Ant (lr 5e-4, clip 0.1, 5 epochs, 20 envs x 200 steps, one
+# minibatch) and SB3's defaults (8 x 256 in minibatches of 64) both lie in the space
+ant8x1: &mujoco
+  rollout: {choice: ["20x200", "8x256", "40x100"]}
+  minibatches: {choice: [1, 4, 32]}
+ant4x2: *mujoco
+ant2x4: *mujoco
+halfcheetah6x1: *mujoco
+halfcheetah2x3: *mujoco
+
 spread:
   rollout: {choice: ["8x100", "8x200", "16x100"]}
   minibatches: {choice: [2, 4, 8]}

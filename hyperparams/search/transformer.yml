@@ -11,14 +11,16 @@
 # plus `rollout` ("<n_envs>x<n_steps>") and `minibatches` (batch_size = rollout size / minibatches).
 # Everything else comes from hyperparams/<algo>.yml; a key given with --hyperparams is fixed.
 
-# MA-MuJoCo around MAT's settings (lr 5e-5, clip 0.05, 10 epochs, 4000 samples in 40 minibatches)
+# MA-MuJoCo around MAT's settings (lr 5e-5, clip 0.05, 10 epochs, 40 envs x 100 steps = 4000
+# samples in 40 minibatches) and HARL's tuned MAPPO for Ant (lr 5e-4, clip 0.1, 5 epochs, 20 envs
+# x 200 steps in one minibatch): both points lie in the space.
 default:
   learning_rate: {loguniform: [1.0e-5, 1.0e-3]}
   clip_range: {uniform: [0.05, 0.3]}
   n_epochs: {int: [2, 15]}
   ent_coef: {loguniform: [1.0e-4, 3.0e-2]}
-  rollout: {choice: ["4x1000", "8x500", "16x250"]}
-  minibatches: {choice: [10, 20, 40]}
+  rollout: {choice: ["40x100", "20x200", "8x500"]}
+  minibatches: {choice: [1, 10, 40]}
 
 # MPE spread: 25-step episodes
 spread:
