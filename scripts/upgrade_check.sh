@@ -25,7 +25,7 @@ rm -rf "$VENV"
 only_torch=$(mktemp)
 trap 'rm -f "$only_torch"' EXIT
 echo "$TORCH" > "$only_torch"
-PIP_CONSTRAINT="$only_torch" "$VENV/bin/python" -m pip install -q --upgrade --upgrade-strategy eager -e ".[test,sweep]"
+PIP_CONSTRAINT="$only_torch" "$VENV/bin/python" -m pip install -q --upgrade --upgrade-strategy eager -e ".[test,sweep,video]"
 
 echo "== versions that differ from constraints.txt (lock -> newest allowed) =="
 "$VENV/bin/python" - <<'PYEOF'
