@@ -2,7 +2,7 @@
 # Does a fresh install of the newest versions setup.cfg allows still pass the quick suite?
 #
 # Builds a scratch venv WITHOUT constraints.txt (torch stays pinned to the CPU build, also
-# against the eager upgrade: an unpinned torch is a multi-GB CUDA download), installs the package with its test and sweep
+# against the eager upgrade: an unpinned torch is a multi-GB CUDA download), installs the package with its test, sweep and video
 # extras, prints every package whose version differs from the lock, then runs the quick suite.
 # Exit status: the suite's. It never touches .venv or constraints.txt; CI runs it without
 # letting it fail the build (make upgrade-check), so drift is reported before it breaks a clone.
