@@ -83,6 +83,8 @@ SLICEABLE = frozenset({"Ant", "HalfCheetah"})
 #: rendering uses it unless ``camera_id`` / ``camera_name`` is given (the default free camera
 #: stays put, and a running cheetah leaves the picture within seconds).
 TRACK_CAMERA = frozenset({"Ant", "HalfCheetah", "Hopper", "Humanoid", "HumanoidStandup", "Swimmer", "Walker2d"})
+#: MuJoCo keywords that only choose the picture: they leave the observations sliceable
+CAMERA_KEYS = frozenset({"camera_id", "camera_name", "default_camera_config", "width", "height"})
 
 
 def _one_joint_per_agent(scenario: str, base_conf: str) -> Callable[[], dict[str, Any]]:
@@ -151,7 +153,8 @@ def make_mamujoco(
         (headless rendering needs ``MUJOCO_GL=egl``); the :data:`TRACK_CAMERA` tasks render
         from their ``track`` camera unless ``camera_id`` / ``camera_name`` is given
     :param fast: build :class:`MaMuJoCoEnv` (``state()`` reuses the step's observation and,
-        for the :data:`SLICEABLE` scenarios without ``mujoco_kwargs``, the agents' observations
+        for the :data:`SLICEABLE` scenarios without ``mujoco_kwargs`` other than the
+        :data:`CAMERA_KEYS`, the agents' observations
         are sliced from it: same values, about 1.6x the steps per second on Ant 8x1);
         ``False`` builds upstream's ``MultiAgentMujocoEnv`` (the benchmark's baseline)
     :param mujoco_kwargs: passed to the Gymnasium MuJoCo env (e.g. ``ctrl_cost_weight``)
@@ -169,7 +172,7 @@ def make_mamujoco(
         args = (scenario, agent_conf)
         kwargs = dict(agent_obsk=int(agent_obsk), agent_factorization=factorization, render_mode=render_mode)
         if fast:
-            slice_obs = scenario in SLICEABLE and not mujoco_kwargs
+            slice_obs = scenario in SLICEABLE and not set(mujoco_kwargs) - CAMERA_KEYS
             env = MaMuJoCoEnv(*args, slice_obs=slice_obs, **kwargs, **mujoco_kwargs)
         else:
             env = MultiAgentMujocoEnv(*args, **kwargs, **mujoco_kwargs)

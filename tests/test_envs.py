@@ -524,12 +524,14 @@ def test_rendering_follows_the_body(scenario, conf):
             inner.data.qpos[0] += 30.0  # far down the track
             mujoco.mj_forward(inner.model, inner.data)
             frame = env.render().astype(int)
-        except Exception as exc:  # no EGL here
-            pytest.skip(f"headless rendering unavailable: {exc}")
         finally:
             env.close()
         # the bodies are orange / brown, the floor black and pale green
         return int(((frame[..., 0] - frame[..., 2]) > 60).sum())
 
+    try:
+        free = body_pixels(camera_id=-1)
+    except Exception as exc:  # no EGL here; a failure of the track camera itself is not skipped
+        pytest.skip(f"headless rendering unavailable: {exc}")
+    assert free < 50
     assert body_pixels() > 500
-    assert body_pixels(camera_id=-1) < 50

@@ -19,12 +19,10 @@ from sb3_rpmat import RPMAT, make_model
 from sb3_rpmat.nn.role_encoder import RoleEncoder
 from sb3_rpmat.role_memory import ChunkBatch, RecurrentMemory, RecurrentStore, WindowMemory
 
-RECURRENT = dict(policy_kwargs=dict(role_memory="recurrent"))
-
 
 @pytest.mark.parametrize("env_kind", ["discrete", "continuous"])
 def test_first_minibatch_ratios_are_one(env_kind):
-    model = small_model("rpmat", env_kind, n_epochs=1, **RECURRENT)
+    model = small_model("rpmat", env_kind, n_epochs=1)
     model.learn(32)
     assert isinstance(model.rollout_buffer.role_store, RecurrentStore)
     assert max(model.first_minibatch_deviation.values()) <= 1e-5, model.first_minibatch_deviation
@@ -36,7 +34,7 @@ def test_every_minibatch_of_cut_chunks_replays_the_rollout(env_kind):
     cut chunks in two, episodes of 4 / 5 steps starting inside chunks: every minibatch re-scores the
     rollout with ratios 1 (learning rate 0: the weights after learn() collected the rollout)."""
     model = small_model("rpmat", env_kind, n_epochs=1, batch_size=10, learning_rate=0.0, normalize_values=False,
-                        policy_kwargs=dict(role_memory="recurrent", history_len=3))
+                        policy_kwargs=dict(history_len=3))
     model.learn(32)
     batches = list(model.rollout_buffer.get(10))
     assert [len(b.orders) for b in batches] == [10, 10, 10, 2]
@@ -51,7 +49,7 @@ def _chunked_rollout(factory, n_steps: int):
     """A recurrent-memory rollout (2 envs), the stored states and starts ``(T, E, ...)`` before
     flattening, and one minibatch of every sample in the buffer's chunk order, with its flat indices."""
     model = make_model("rpmat", DummyVecEnv([factory] * 2), seed=0, n_steps=n_steps, batch_size=2 * n_steps,
-                       policy_kwargs=dict(n_embd=16, history_len=4, role_memory="recurrent"))
+                       policy_kwargs=dict(n_embd=16, history_len=4))
     buffer = collect_rollout(model)
     stored = buffer.role_store.start_state.copy()  # (T, E, n, hidden): the state before each step
     starts = buffer.episode_starts.astype(bool)  # (T, E)
@@ -170,7 +168,7 @@ def test_step_runs_is_one_gru_step_of_every_run():
 def test_policy_matches_window_mode_until_the_window_slides():
     """Same weights, same observations: both memories give the same role logits for H steps."""
     window = small_model("rpmat_window", policy_kwargs=dict(history_len=4))
-    carried = small_model("rpmat", policy_kwargs=dict(history_len=4, role_memory="recurrent"))
+    carried = small_model("rpmat", policy_kwargs=dict(history_len=4))
     carried.policy.load_state_dict(window.policy.state_dict())
     th.manual_seed(3)
     obs = th.randn(6, 1, window.policy.n_agents, window.policy.obs_dim)
@@ -187,7 +185,7 @@ def test_policy_matches_window_mode_until_the_window_slides():
 
 
 def test_state_resets_at_episode_start_and_buffer_keeps_the_step_start_state():
-    model = small_model("rpmat", n_epochs=1, n_envs=1, batch_size=16, **RECURRENT)
+    model = small_model("rpmat", n_epochs=1, n_envs=1, batch_size=16)
     policy = model.policy
     obs = th.randn(1, policy.n_agents, policy.obs_dim)
     fresh = policy.advance_memory(None, obs, th.tensor([True]))
@@ -212,7 +210,7 @@ def test_episodes_longer_than_the_rollout_continue_from_the_stored_state():
     last rollout, its first step keeps its Eq 7 term, and the ratios stay 1."""
     venv = DummyVecEnv([lambda: make_toy_reach(episode_length=50)])
     model = make_model("rpmat", venv, seed=0, n_steps=8, batch_size=8, n_epochs=1,
-                       policy_kwargs=dict(n_embd=32, history_len=4, role_memory="recurrent"))
+                       policy_kwargs=dict(n_embd=32, history_len=4))
     model.learn(16)
     store = model.rollout_buffer.role_store
     assert np.abs(store.start_state[0]).sum() > 0 and store.length[0] == 9  # t = 0 of the second rollout
@@ -223,7 +221,7 @@ def test_episodes_longer_than_the_rollout_continue_from_the_stored_state():
 
 
 def test_rank_and_role_losses_reach_the_gru():
-    model = small_model("rpmat", **RECURRENT)
+    model = small_model("rpmat")
     model.learn(32)
     batch = next(model.rollout_buffer.get(32))
     policy = model.policy
@@ -237,7 +235,7 @@ def test_rank_and_role_losses_reach_the_gru():
 
 
 def test_checkpoint_keeps_the_memory_mode(tmp_path):
-    model = small_model("rpmat", "continuous", **RECURRENT)
+    model = small_model("rpmat", "continuous")
     model.learn(32)
     model.save(tmp_path / "model.zip")
     env = TEST_ENVS["continuous"]()
