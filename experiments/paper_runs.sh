@@ -44,7 +44,8 @@ four_algos() {  # four_algos ENV GROUP STEPS EVAL_FREQ EVAL_EPISODES [SAVE_FREQ]
 }
 
 spread() { four_algos spread spread "${SPREAD_STEPS:-100000}" 10000 16; }  # MPE simple_spread
-ant() { four_algos ant8x1 ant "${ANT_STEPS:-100000}" 20000 3; }           # MA-MuJoCo Ant 8x1
+# MA-MuJoCo Ant 8x1 (issue 15), the same protocol as HalfCheetah below; ANT_STEPS=2000000 for the 2M runs
+ant() { four_algos ant8x1 ant "${ANT_STEPS:-1000000}" 50000 5 100000; }
 # MA-MuJoCo HalfCheetah 6x1 (issue 15), the paper's protocol: 1M steps, 5 episodes every 50k,
 # a checkpoint every 100k (a stopped run resumes: train.py -i <run>/rl_model_<k>_steps.zip -n 1000000)
 halfcheetah() { four_algos halfcheetah6x1 halfcheetah "${HC_STEPS:-1000000}" 50000 5 100000; }
