@@ -3,9 +3,11 @@
 * Final performance of a run = the mean of its last 5 evaluations (each evaluation = the mean
   return over its episodes); per (env, algorithm): mean +/- std over runs (seeds), the std
   being the population std (``np.std``, ddof 0).
-* IQM (interquartile mean, as rliable's ``trim_mean(x, 0.25)``) of the final scores with a
-  percentile bootstrap 95% confidence interval over runs, where there are at least
-  ``min_runs_iqm`` runs. Implemented here with numpy (no rliable dependency).
+* IQM (interquartile mean, as rliable's ``trim_mean(x, 0.25)``) of the last 5 evaluations of
+  every run pooled (3 seeds give 15 scores, so the trimming means something; over 3 per-run
+  finals it would be the plain mean), with a percentile bootstrap 95% confidence interval that
+  resamples whole runs (a run's evaluations are not independent of each other), where there are
+  at least ``min_runs_iqm`` runs. Implemented here with numpy (no rliable dependency).
 * Learning curves: the mean evaluation score over runs against env steps, with a bootstrap 95%
   confidence band of that mean, one panel per env.
 
@@ -46,6 +48,10 @@ class Run:
     def final(self, last: int = LAST_N) -> float:
         """Mean of the last ``last`` evaluations (all of them when there are fewer)."""
         return float(np.mean(self.values[-last:]))
+
+    def last(self, last: int = LAST_N) -> np.ndarray:
+        """The last ``last`` evaluation scores (all of them when there are fewer)."""
+        return self.values[-last:]
 
 
 def load_run(path: Path, metric: str = "return") -> Run:
@@ -95,19 +101,24 @@ def iqm(scores: np.ndarray, axis: int = -1) -> np.ndarray:
     return np.take(scores, np.arange(cut, n - cut), axis=axis).mean(axis=axis)
 
 
-def bootstrap_ci(scores: Sequence[float] | np.ndarray, statistic=iqm, n_boot: int = 2000, confidence: float = 0.95,
-                 seed: int = 0) -> tuple[float, float]:
-    """Percentile bootstrap interval of ``statistic`` over resampled runs.
+def pooled_iqm_ci(per_run: Sequence[np.ndarray], n_boot: int = 2000, confidence: float = 0.95,
+                  seed: int = 0) -> tuple[float, tuple[float, float]]:
+    """IQM of the runs' scores pooled, and its percentile bootstrap interval over resampled runs.
 
-    :param statistic: maps an ``(n_boot, n)`` array to ``(n_boot,)`` along the last axis
+    :param per_run: one array of scores per run (its last evaluations); a resample draws runs
+        with replacement and pools all of each drawn run's scores
+    :return: ``(iqm, (low, high))``
     """
-    values = np.asarray(scores, dtype=float)
+    arrays = [np.asarray(a, dtype=float).ravel() for a in per_run]
     rng = np.random.default_rng(seed)
-    samples = values[rng.integers(len(values), size=(n_boot, len(values)))]
-    stats = statistic(samples, axis=-1)
+    draws = rng.integers(len(arrays), size=(n_boot, len(arrays)))
+    if len({len(a) for a in arrays}) == 1:  # equal lengths: one (n_boot, runs * scores) array
+        stats = iqm(np.stack(arrays)[draws].reshape(n_boot, -1), axis=-1)
+    else:
+        stats = np.array([iqm(np.concatenate([arrays[i] for i in row])) for row in draws])
     alpha = (1 - confidence) / 2
     low, high = np.quantile(stats, [alpha, 1 - alpha])
-    return float(low), float(high)
+    return float(iqm(np.concatenate(arrays))), (float(low), float(high))
 
 
 def align(runs: Sequence[Run]) -> tuple[np.ndarray, np.ndarray]:
@@ -136,7 +147,7 @@ class Row:
     scores: list[float]
 
 
-def summarize(runs: Sequence[Run], last: int = LAST_N, min_runs_iqm: int = 4, n_boot: int = 2000,
+def summarize(runs: Sequence[Run], last: int = LAST_N, min_runs_iqm: int = 3, n_boot: int = 2000,
               seed: int = 0) -> list[Row]:
     """One :class:`Row` per (env, algorithm), sorted by env then algorithm."""
     groups: dict[tuple[str, str], list[Run]] = {}
@@ -145,12 +156,14 @@ def summarize(runs: Sequence[Run], last: int = LAST_N, min_runs_iqm: int = 4, n_
     rows = []
     for (env, algo), members in sorted(groups.items()):
         scores = np.array([r.final(last) for r in members])
-        enough = len(scores) >= min_runs_iqm
+        estimate: float | None = None
+        ci: tuple[float, float] | None = None
+        if len(scores) >= min_runs_iqm:
+            estimate, ci = pooled_iqm_ci([r.last(last) for r in members], n_boot, seed=seed)
         last_steps = [int(r.timesteps[-1]) for r in members]
         rows.append(Row(
             env, algo, len(scores), (min(last_steps), max(last_steps)),
-            float(scores.mean()), float(scores.std()), float(iqm(scores)) if enough else None,
-            bootstrap_ci(scores, iqm, n_boot, seed=seed) if enough else None,
+            float(scores.mean()), float(scores.std()), estimate, ci,
             any(len(r.values) < last for r in members), scores.tolist(),
         ))
     return rows
@@ -167,7 +180,8 @@ def markdown_table(rows: Sequence[Row], last: int = LAST_N, metric: str = "retur
         final = f"{r.mean:.3f} ± {r.std:.3f}{' †' if r.short else ''}"
         lines.append(f"| {r.env} | {r.algo} | {r.n_runs} | {steps} | {final} | {iqm_text} |")
     lines += ["", f"Final {name} of a run = mean of its last {last} evaluations; ± is the std over runs (ddof 0). "
-              "IQM = interquartile mean over runs, percentile bootstrap 95% CI (shown from 4 runs)."]
+              f"IQM = interquartile mean of the runs' last {last} evaluations pooled, with a percentile bootstrap "
+              "95% CI over resampled runs (shown from 3 runs)."]
     if any(r.short for r in rows):
         lines.append(f"† some runs have fewer than {last} evaluations: their final {name} averages all they have.")
     return "\n".join(lines)
@@ -214,7 +228,7 @@ def plot_curves(runs: Sequence[Run], path: str | Path, n_boot: int = 1000, seed:
     return Path(path)
 
 
-def build_report(paths: Iterable[str | Path], out_dir: str | Path, last: int = LAST_N, min_runs_iqm: int = 4,
+def build_report(paths: Iterable[str | Path], out_dir: str | Path, last: int = LAST_N, min_runs_iqm: int = 3,
                  seed: int = 0, metric: str = "return") -> dict[str, Path | str | list[Row]]:
     """Write ``report.md``, ``learning_curves.png`` and ``final_scores.csv`` into ``out_dir``.
 

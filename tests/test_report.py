@@ -59,7 +59,10 @@ def test_table_is_mean_of_last_five_evaluations_then_mean_std_over_seeds(logs):
         assert row.std == pytest.approx(np.sqrt(np.mean((np.array(finals) - np.mean(finals)) ** 2)), abs=1e-12)
         assert sorted(row.scores) == pytest.approx(sorted(finals))
     assert rows[("ant8x1", "rpmat")].steps == (10_000, 10_000)
-    assert rows[("ant8x1", "rpmat")].iqm is not None and rows[("order_game", "mappo")].iqm is None  # 3 < 4 runs
+    assert all(row.iqm is not None for row in rows.values())  # from 3 runs
+    assert report.summarize(report.find_runs([root / "mappo"]), min_runs_iqm=4)[0].iqm is None
+    pooled = np.concatenate([[np.mean(e) for e in results[-5:]] for results in data[("order_game", "mappo")]])
+    assert rows[("order_game", "mappo")].iqm == pytest.approx(report.iqm(pooled))  # 15 scores: 3 trimmed at each end
     table = report.markdown_table(list(rows.values()))
     row = rows[("ant8x1", "mat")]
     assert f"| ant8x1 | mat | 5 | 10,000 | {row.mean:.3f} ± {row.std:.3f} | {row.iqm:.3f} [" in table
@@ -71,13 +74,26 @@ def test_iqm_and_bootstrap():
     scipy_stats = pytest.importorskip("scipy.stats")
     x = np.random.default_rng(1).normal(size=(13,))
     assert report.iqm(x) == pytest.approx(scipy_stats.trim_mean(x, 0.25))
-    low, high = report.bootstrap_ci(x, seed=3)
-    assert low <= report.iqm(x) <= high
-    assert report.bootstrap_ci(x, seed=3) == (low, high)  # seeded
-    assert report.bootstrap_ci([2.0] * 6) == (2.0, 2.0)
-    wide = report.bootstrap_ci(x[:5], seed=0)
-    narrow = report.bootstrap_ci(np.tile(x[:5], 20), seed=0)
+    runs = [x[:4], x[4:8], x[8:12]]
+    estimate, (low, high) = report.pooled_iqm_ci(runs, seed=3)
+    assert estimate == pytest.approx(report.iqm(x[:12])) and low <= estimate <= high
+    assert report.pooled_iqm_ci(runs, seed=3) == (estimate, (low, high))  # seeded
+    assert report.pooled_iqm_ci(runs + [x[12:]], seed=3)[0] == pytest.approx(report.iqm(x))  # unequal lengths
+    wide = report.pooled_iqm_ci([x[:1], x[1:2], x[2:3], x[3:4]], seed=0)[1]
+    narrow = report.pooled_iqm_ci([x[:1], x[1:2], x[2:3], x[3:4]] * 20, seed=0)[1]
     assert narrow[1] - narrow[0] < wide[1] - wide[0]
+
+
+def test_iqm_interval_resamples_whole_runs():
+    """Identical runs leave nothing to resample: a zero-width interval, however spread each run is.
+
+    A bootstrap over the pooled evaluations would give a wide one; different runs give one too.
+    """
+    spread = np.array([0.0, 10.0, 20.0, 30.0, 40.0])
+    estimate, (low, high) = report.pooled_iqm_ci([spread] * 3)
+    assert low == high == estimate == pytest.approx(20.0)
+    _, (low, high) = report.pooled_iqm_ci([spread, spread + 50, spread + 100])
+    assert high - low > 50
 
 
 def test_short_runs_are_flagged_and_unequal_grids_are_aligned(tmp_path):
