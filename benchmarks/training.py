@@ -114,6 +114,44 @@ def minibatch_flops(model) -> float:
     return float(counter.get_total_flops())
 
 
+def minibatch_ops(model) -> dict[str, int]:
+    """Operators one minibatch update dispatches: forward (loss), backward, and the clip + Adam step.
+
+    On one CPU thread a small operator costs about as much to launch as to run, so this count,
+    more than the FLOPs, is what separates the presets' update times at these sizes.
+    """
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    phases = ("forward", "backward", "step")
+    counts = dict.fromkeys(phases, 0)
+    phase = ["forward"]
+
+    class Count(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            counts[phase[0]] += 1
+            return func(*args, **(kwargs or {}))
+
+    batch = next(model.rollout_buffer.get(model.batch_size))
+    policy = model.policy
+    policy.set_training_mode(True)
+    kernels = native_kernels if hasattr(model, "compute_losses") else contextlib.nullcontext
+    with kernels(), Count():
+        if hasattr(model, "compute_losses"):
+            loss = model.compute_losses(batch, 0.2, None, 0.2)["loss"]
+        else:
+            values, log_prob, _ = policy.evaluate_actions(batch.observations, batch.actions)
+            ratio = th.exp(log_prob - batch.old_log_prob)
+            loss = -th.min(ratio * batch.advantages, ratio.clamp(0.8, 1.2) * batch.advantages).mean() \
+                + 0.5 * (batch.returns - values.flatten()).pow(2).mean()
+        phase[0] = "backward"
+        policy.optimizer.zero_grad()
+        loss.backward()
+        phase[0] = "step"
+        th.nn.utils.clip_grad_norm_(policy.parameters(), model.max_grad_norm)
+        policy.optimizer.step()
+    return counts
+
+
 def rpmat_minibatch_parts(model) -> dict[str, Callable[[], None]]:
     """Forward + backward of each network of RPMAT's policy on one minibatch, inputs detached.
 
@@ -188,6 +226,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
         minibatch[algo] = {k: float(np.median(v)) * 1e3 for k, v in t.items()}
 
     flops = {algo: minibatch_flops(model) for algo, (model, _) in models.items()}
+    ops = {algo: minibatch_ops(model) for algo, (model, _) in models.items()}
     parts = {}
     for algo in models:
         if getattr(models[algo][0].policy, "role_encoder", None) is not None:
@@ -202,7 +241,8 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
         rate = flops[algo] / (d["forward+backward+step"] * 1e-3) / 1e9
         print(f"  one minibatch of {args.batch_size} ({algo}): " + ", ".join(f"{k} {v:.2f} ms" for k, v in d.items())
               + f"; {flops[algo] / 1e6:.1f} MFLOP (matmuls, forward + backward) = {rate:.1f} GFLOP/s, "
-              f"{flops[algo] / flops[base]:.1f}x {base}'s")
+              f"{flops[algo] / flops[base]:.1f}x {base}'s; " + " + ".join(f"{v} {k}" for k, v in ops[algo].items())
+              + " operators")
     for algo, d in parts.items():
         print(f"  {algo} minibatch, forward+backward per network (ms): "
               + ", ".join(f"{k} {v:.2f}" for k, v in d.items()))
@@ -213,6 +253,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
                                  median_ratio(rollout / np.asarray(walls[algo]), rollout / np.asarray(walls["mappo"])),
                                  0.5, at_least=True))
     payload = {"args": vars(args), "rows": rows, "split": splits, "minibatch_ms": minibatch, "minibatch_flops": flops,
+               "minibatch_operators": ops,
                "rpmat_minibatch_forward_backward_ms": parts,
                "learn_seconds": walls, "targets": targets}
     write_json("training", args, payload)
