@@ -65,10 +65,11 @@ def build(algo: str, args: argparse.Namespace, device: th.device):
     return model, split
 
 
-def minibatch_update(model, batch_size: int | None = None) -> dict[str, Callable[[], None]]:
-    """Callables timing one minibatch of ``model``'s update on its last rollout.
+def minibatch_loss(model, batch_size: int | None = None) -> tuple[Callable[[], th.Tensor], Callable]:
+    """The loss of one minibatch of ``model``'s last rollout, and the kernel context its update runs in.
 
     :param batch_size: samples (joint env steps) in the minibatch; ``None``: the model's ``batch_size``
+    :return: ``(loss, kernels)``: ``loss()`` builds the loss; ``kernels()`` is a context manager
     """
     batch = next(model.rollout_buffer.get(batch_size or model.batch_size))
     policy = model.policy
@@ -87,7 +88,13 @@ def minibatch_update(model, batch_size: int | None = None) -> dict[str, Callable
             return -surrogate + 0.5 * (batch.returns - values.flatten()).pow(2).mean() - 0.0 * entropy.mean()
 
     # RPMAT.train runs under native_kernels(); plain PPO (MAPPO) with PyTorch's defaults
-    kernels = native_kernels if hasattr(model, "compute_losses") else contextlib.nullcontext
+    return loss, native_kernels if hasattr(model, "compute_losses") else contextlib.nullcontext
+
+
+def minibatch_update(model, batch_size: int | None = None) -> dict[str, Callable[[], None]]:
+    """Callables timing one minibatch of ``model``'s update on its last rollout (:func:`minibatch_loss`)."""
+    loss, kernels = minibatch_loss(model, batch_size)
+    policy = model.policy
 
     def forward() -> None:
         with th.no_grad(), kernels():
@@ -131,21 +138,13 @@ def minibatch_ops(model) -> dict[str, int]:
             counts[phase[0]] += 1
             return func(*args, **(kwargs or {}))
 
-    batch = next(model.rollout_buffer.get(model.batch_size))
+    loss, kernels = minibatch_loss(model)
     policy = model.policy
-    policy.set_training_mode(True)
-    kernels = native_kernels if hasattr(model, "compute_losses") else contextlib.nullcontext
     with kernels(), Count():
-        if hasattr(model, "compute_losses"):
-            loss = model.compute_losses(batch, 0.2, None, 0.2)["loss"]
-        else:
-            values, log_prob, _ = policy.evaluate_actions(batch.observations, batch.actions)
-            ratio = th.exp(log_prob - batch.old_log_prob)
-            loss = -th.min(ratio * batch.advantages, ratio.clamp(0.8, 1.2) * batch.advantages).mean() \
-                + 0.5 * (batch.returns - values.flatten()).pow(2).mean()
+        value = loss()
         phase[0] = "backward"
         policy.optimizer.zero_grad()
-        loss.backward()
+        value.backward()
         phase[0] = "step"
         th.nn.utils.clip_grad_norm_(policy.parameters(), model.max_grad_norm)
         policy.optimizer.step()

@@ -47,7 +47,7 @@ class Run:
 
     def final(self, last: int = LAST_N) -> float:
         """Mean of the last ``last`` evaluations (all of them when there are fewer)."""
-        return float(np.mean(self.values[-last:]))
+        return float(np.mean(self.last(last)))
 
     def last(self, last: int = LAST_N) -> np.ndarray:
         """The last ``last`` evaluation scores (all of them when there are fewer)."""
