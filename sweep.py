@@ -9,6 +9,7 @@
 Every trial is a train.py run into its own run folder <log-folder>/<algo>/<env>_<k>/, so
 `python evaluate.py --report` reads a sweep unchanged. The sweep folder <log-folder>/sweeps/<name>/
 gets summary.md / summary.csv and, for a search, best.yml (a hyperparams section for train.py -conf).
+A search trains the preset's own settings first, then the space file's start: points, then samples.
 Running the same grid command again skips finished trials and resumes unfinished ones. Ctrl-C:
 every trial saves a checkpoint, then the sweep stops. Needs the sweep extra: pip install -e ".[sweep]".
 """

@@ -10,14 +10,20 @@ default:
   minibatches: {choice: [4, 16, 32]}
 
 # MA-MuJoCo: HARL's tuned MAPPO for Ant (lr 5e-4, clip 0.1, 5 epochs, 20 envs x 200 steps, one
-# minibatch) and SB3's defaults (8 x 256 in minibatches of 64) both lie in the space
-ant8x1: &mujoco
+# minibatch) and SB3's defaults (8 x 256 in minibatches of 64) both lie in the space. A search
+# trains the preset's settings first (SB3's; their ent_coef 0 at the space's lowest), then on Ant
+# HARL's (`start:`, see transformer.yml; no entropy bonus there either)
+halfcheetah6x1: &mujoco
   rollout: {choice: ["20x200", "8x256", "40x100"]}
   minibatches: {choice: [1, 4, 32]}
-ant4x2: *mujoco
-ant2x4: *mujoco
-halfcheetah6x1: *mujoco
 halfcheetah2x3: *mujoco
+ant8x1: &ant
+  rollout: {choice: ["20x200", "8x256", "40x100"]}
+  minibatches: {choice: [1, 4, 32]}
+  start:
+    - {learning_rate: 5.0e-4, clip_range: 0.1, n_epochs: 5, rollout: "20x200", minibatches: 1, ent_coef: 1.0e-5}
+ant4x2: *ant
+ant2x4: *ant
 
 spread:
   rollout: {choice: ["8x100", "8x200", "16x100"]}

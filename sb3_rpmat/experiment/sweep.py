@@ -251,10 +251,21 @@ def _search(options: SweepOptions, settings: TrialSettings) -> tuple[dict[str, A
     grace = options.grace_period or max(eval_freq, int(n / options.reduction_factor**2))
     scheduler = ASHAScheduler(time_attr="timesteps", max_t=n, grace_period=min(grace, n),
                               reduction_factor=options.reduction_factor, stop_last_trials=False)
-    config = tune.TuneConfig(metric="eval_return", mode="max", search_alg=OptunaSearch(seed=options.seeds[0]),
-                             scheduler=scheduler, num_samples=options.trials)
+    points, notes = sweep_space.start_points(algo, env, space, base, options.space)
+    for note in notes:
+        print(f"[sweep] {note}", flush=True)
+    for label, point in points:
+        print(f"[sweep] first trials: {label} " + " ".join(f"{k}={v}" for k, v in point.items()), flush=True)
+    search = OptunaSearch(seed=options.seeds[0], points_to_evaluate=[search_point(p) for _, p in points] or None)
+    config = tune.TuneConfig(metric="eval_return", mode="max", search_alg=search, scheduler=scheduler,
+                             num_samples=options.trials)
     keys = [key for key, _ in sweep_space.leaves(space)]
     return {"hp": sweep_space.to_domains(space)}, config, keys
+
+
+def search_point(point: dict[str, Any]) -> dict[str, Any]:
+    """A point of the space (dotted keys) as Optuna's names for the ``hp`` part of the param space."""
+    return {"hp/" + key.replace(".", "/"): value for key, value in point.items()}
 
 
 def run_sweep(options: SweepOptions, callbacks: Sequence[tune.Callback] = ()) -> SweepResult:

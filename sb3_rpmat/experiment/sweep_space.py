@@ -15,10 +15,17 @@ section, one section per env merged over it) but each value is a distribution, o
 (:data:`DERIVED_KEYS`); every other key is a constructor argument or a ``policy_kwargs`` key of
 the preset, checked like ``train.py --hyperparams``. An env section replaces a distribution
 whole (it is not merged key by key).
+
+A section may also list ``start:`` points, plain values of some of the space's keys, which the
+search trains first, after the preset's own settings (:func:`start_points`)::
+
+    start:
+      - {learning_rate: 5.0e-4, clip_range: 0.1, n_epochs: 5, rollout: "20x200", minibatches: 1}
 """
 
 from __future__ import annotations
 
+import inspect
 import itertools
 from collections.abc import Mapping
 from pathlib import Path
@@ -39,6 +46,8 @@ SEARCH_DIR = HYPERPARAMS_DIR / "search"
 DISTRIBUTIONS = ("loguniform", "uniform", "int", "logint", "choice")
 #: keys of a space that set other hyperparameters: rollout -> n_envs, n_steps; minibatches -> batch_size
 DERIVED_KEYS = ("rollout", "minibatches")
+#: key of a space-file section that lists the points a search trains first (not a distribution)
+START_KEY = "start"
 
 
 def _is_spec(value: Any) -> bool:
@@ -108,15 +117,20 @@ def parse_rollout(text: Any) -> tuple[int, int]:
     return n_envs, n_steps
 
 
+def _section(algo: str, env: str, path: str | Path | None) -> dict[str, Any]:
+    get_algo(algo)
+    sections = _read_space(Path(path) if path else SEARCH_DIR / f"{algo}.yml")
+    return _merge_space(sections.get("default", {}), sections.get(env, {}))
+
+
 def load_space(algo: str, env: str, path: str | Path | None = None) -> dict[str, Any]:
     """The ``default`` section of the space file merged with the ``<env>`` section (distributions, nested).
 
     :param path: another file with the same layout (default: ``hyperparams/search/<algo>.yml``)
     """
-    get_algo(algo)
     path = Path(path) if path else SEARCH_DIR / f"{algo}.yml"
-    sections = _read_space(path)
-    space = _merge_space(sections.get("default", {}), sections.get(env, {}))
+    space = _section(algo, env, path)
+    space.pop(START_KEY, None)
     found = leaves(space)
     if not found:
         raise ExperimentError(f"{path}: the search space for {algo} on {env} is empty")
@@ -197,3 +211,110 @@ def check_space(algo: str, space: Mapping[str, Any], base: Mapping[str, Any], wh
         n_envs, n_steps = parse_rollout(rollout)
         if (n_envs * n_steps) % int(minibatches) or n_envs * n_steps // int(minibatches) < 2:
             raise ExperimentError(f"{where}: rollout {rollout} does not split into {minibatches} minibatches")
+
+
+def _default(cls: type, key: str) -> Any:
+    """The default of ``key`` in the first ``__init__`` along ``cls``'s MRO that names it, else ``None``."""
+    for klass in cls.__mro__:
+        init = vars(klass).get("__init__")
+        if init is None:
+            continue
+        param = inspect.signature(init).parameters.get(key)
+        if param is not None:
+            return None if param.default is param.empty else param.default
+    return None
+
+
+def preset_value(algo: str, key: str, base: Mapping[str, Any]) -> Any:
+    """What a run of ``algo`` with hyperparameters ``base`` uses for the space key ``key``
+    (dotted for ``policy_kwargs``; ``rollout`` and ``minibatches`` derived): the value in ``base``,
+    else the preset's own keyword, else the constructor's default (``None`` where there is none)."""
+    spec = get_algo(algo)
+    if key in DERIVED_KEYS:
+        n_envs = int(base.get("n_envs", 1))
+        n_steps = int(base.get("n_steps", _default(spec.algo_class, "n_steps")))
+        if key == "rollout":
+            return f"{n_envs}x{n_steps}"
+        batch = int(base.get("batch_size", _default(spec.algo_class, "batch_size")))
+        return n_envs * n_steps // batch if (n_envs * n_steps) % batch == 0 else None
+    if key.startswith("policy_kwargs."):
+        name = key.split(".", 1)[1]
+        kwargs = {**spec.policy_kwargs, **(base.get("policy_kwargs") or {})}
+        return kwargs[name] if name in kwargs else _default(spec.policy_class, name)
+    kwargs = {**spec.algo_kwargs, **base}
+    return kwargs[key] if key in kwargs else _default(spec.algo_class, key)
+
+
+def _fit(key: str, spec: Mapping[str, Any], value: Any) -> tuple[Any, str | None]:
+    """``(nearest, why)``: ``value`` as the distribution ``spec`` holds it and ``None``, or, for a
+    value outside the space, the nearest end of a range (``None`` for a choice or a non-number) and why."""
+    (kind, args), = spec.items()
+    if kind == "choice":
+        match = [v for v in args if v == value or str(v) == str(value)]
+        return (match[0], None) if match else (None, f"{key}={value!r} is not one of {args}")
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None, f"{key}={value!r} is not a number"
+    low, high = args
+    nearest = min(max(value, low), high)
+    nearest = int(round(nearest)) if kind in ("int", "logint") else nearest
+    return (nearest, None) if nearest == value else (nearest, f"{key}={value!r} lies outside [{low}, {high}]")
+
+
+def start_points(algo: str, env: str, space: Mapping[str, Any], base: Mapping[str, Any],
+                 path: str | Path | None = None) -> tuple[list[tuple[str, dict[str, Any]]], list[str]]:
+    """The points a search of ``algo`` on ``env`` trains before it samples: the preset's own
+    settings (``base``, the hyperparameters a plain train.py run resolves), then each ``start:``
+    point of the space file's env section, its missing keys taken from the preset's point.
+
+    :param space: the space searched (:func:`load_space` after :func:`fix_keys`): a key it does not
+        hold is not part of any point
+    :return: ``(label, {dotted key: value})`` per point, and notes on the preset's point: a value
+        outside a range is tried at the range's nearest end; one that is not one of a choice drops it
+    :raises ExperimentError: a ``start:`` point with a key the space file does not search, or a value
+        outside it (a key that ``space`` lacks because ``--hyperparams`` fixes it is left out, with a note)
+    """
+    where = Path(path) if path else SEARCH_DIR / f"{algo}.yml"
+    specs = dict(leaves(space))
+    notes: list[str] = []
+    preset: dict[str, Any] | None = {}
+    for key, spec in specs.items():
+        nearest, why = _fit(key, spec, preset_value(algo, key, base))
+        if why:
+            notes.append(f"the preset's settings: {why}" + ("" if nearest is None else f"; tried as {nearest!r}"))
+        if preset is not None:
+            preset = None if nearest is None else {**preset, key: nearest}
+    points = [] if preset is None else [("preset", preset)]
+    if preset is None:
+        notes.append("the preset's settings are not a point of this space; the search starts at its start: points")
+    searched = dict(leaves(load_space(algo, env, path)))
+    given = _section(algo, env, path).get(START_KEY) or []
+    if not isinstance(given, list) or not all(isinstance(p, Mapping) for p in given):
+        raise ExperimentError(f"{where}: {env}: {START_KEY} must be a list of mappings of the space's keys")
+    for k, point in enumerate(given, 1):
+        full = dict(preset or {})
+        for key, value in _flatten(point):
+            if key not in searched:
+                raise ExperimentError(f"{where}: {env}: start point {k}: {key} is not searched "
+                                      f"(the space: {', '.join(searched)})")
+            if key not in specs:  # fixed (--hyperparams): the fixed value wins
+                notes.append(f"start {k}: {key} is fixed, not {value!r}")
+                continue
+            full[key], why = _fit(key, specs[key], value)
+            if why:
+                raise ExperimentError(f"{where}: {env}: start point {k}: {why}")
+        missing = sorted(set(specs) - set(full))
+        if missing:
+            raise ExperimentError(f"{where}: {env}: start point {k} needs {', '.join(missing)} "
+                                  "(the preset's settings are not a point of this space)")
+        points.append((f"start {k}", full))
+    return points, notes
+
+
+def _flatten(point: Mapping[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
+    out = []
+    for key, value in point.items():
+        if isinstance(value, Mapping):
+            out += _flatten(value, f"{prefix}{key}.")
+        else:
+            out.append((prefix + key, value))
+    return out
