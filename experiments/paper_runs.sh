@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The runs behind the README's results section (issue 6), with the budgets this 2-core
 # machine allowed. Run folders land in ${LOGS:-logs/paper}/<algo>/<env>_<k>/; the report and
-# order statistics are built at the end. Usage: bash experiments/paper_runs.sh [order|spread|ant|halfcheetah|memory|report]
+# order statistics are built at the end. Usage: bash experiments/paper_runs.sh [order|spread|ant|halfcheetah|tune|memory|report]
 set -euo pipefail
 cd "${CODE:-$(dirname "$0")/..}"   # CODE: run a frozen checkout (e.g. a git worktree) of the code
 PY=${PY:-.venv/bin/python}
@@ -49,6 +49,20 @@ ant() { four_algos ant8x1 ant "${ANT_STEPS:-1000000}" 50000 5 100000; }
 # MA-MuJoCo HalfCheetah 6x1 (issue 15), the paper's protocol: 1M steps, 5 episodes every 50k,
 # a checkpoint every 100k (a stopped run resumes: train.py -i <run>/rl_model_<k>_steps.zip -n 1000000)
 halfcheetah() { four_algos halfcheetah6x1 halfcheetah "${HC_STEPS:-1000000}" 50000 5 100000; }
+
+# Issue 15 part 2: one search per (algo, env), TRIALS trials of TUNE_STEPS steps, two at a time;
+# each starts at the preset's settings, then HARL's on Ant. Rerun: a stopped search continues, a finished one runs nothing.
+tune() {
+    local env algo name
+    for env in ${TUNE_ENVS:-halfcheetah6x1 ant8x1}; do
+        for algo in ${TUNE_ALGOS:-rpmat mat mappo}; do
+            name=tune-$algo-$env
+            "$PY" sweep.py --tune --algo "$algo" --env "$env" --trials "${TRIALS:-12}" -n "${TUNE_STEPS:-300000}" \
+                -f "$LOGS/tune" --eval-freq 50000 --eval-episodes 5 --save-freq 0 \
+                $([ -d "$LOGS/tune/sweeps/$name" ] && echo --resume)
+        done
+    done
+}
 
 memory() {  # role memory, window vs recurrent (issue 13): reveal="first", 3 seeds, two order games
     local task algo seed group
