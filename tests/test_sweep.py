@@ -30,7 +30,7 @@ pytest.importorskip("optuna", reason="the sweep tests need optuna: pip install -
 from ray.tune import Callback  # noqa: E402
 from stable_baselines3 import PPO  # noqa: E402
 
-from sb3_rpmat.experiment import sweep  # noqa: E402
+from sb3_rpmat.experiment import load_hyperparams, sweep  # noqa: E402
 from sb3_rpmat.experiment.sweep_space import to_hyperparams  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -169,6 +169,11 @@ def test_search_writes_a_section_that_train_reproduces(local_ray, tmp_path):
     assert f"{hp['n_envs']}x{hp['n_steps']}" == sampled["rollout"]
     assert hp["batch_size"] == hp["n_envs"] * hp["n_steps"] // int(sampled["minibatches"])
     assert f"{hp['policy_kwargs']['score_scale']:.3g}" == sampled["policy_kwargs.score_scale"]
+    # the first trial trained the preset's own settings, and the summary says so
+    assert [r.origin for r in result.rows] == ["preset", "sampled", "sampled", "sampled"]
+    preset = load_hyperparams("rpmat", "order_game")
+    assert f"learning_rate={preset['learning_rate']:.3g}" in result.rows[0].config.split()
+    assert "| preset |" in (result.folder / "summary.md").read_text()
 
     # -conf best.yml and the --hyperparams command both give a run with the trial's configuration
     conf = train.main(["--algo", "rpmat", "--env", "order_game", "--seed", "0", "-conf", str(best.path),

@@ -238,8 +238,10 @@ def _settings(options: SweepOptions, name: str, log_folder: Path) -> TrialSettin
     )
 
 
-def _search(options: SweepOptions, settings: TrialSettings) -> tuple[dict[str, Any], tune.TuneConfig, list[str]]:
-    """Optuna over the space, ASHA on the returns: the search part of the param space, TuneConfig, its keys."""
+def _search(options: SweepOptions, settings: TrialSettings
+            ) -> tuple[dict[str, Any], tune.TuneConfig, list[str], list[tuple[str, dict[str, Any]]]]:
+    """Optuna over the space, ASHA on the returns: the search part of the param space, TuneConfig,
+    its keys, and the points it trains first."""
     algo, env = options.algos[0], options.envs[0]
     base, _ = resolve_hyperparams(settings, algo, env)
     where = options.space or str(sweep_space.SEARCH_DIR / f"{algo}.yml")
@@ -260,7 +262,7 @@ def _search(options: SweepOptions, settings: TrialSettings) -> tuple[dict[str, A
     config = tune.TuneConfig(metric="eval_return", mode="max", search_alg=search, scheduler=scheduler,
                              num_samples=options.trials)
     keys = [key for key, _ in sweep_space.leaves(space)]
-    return {"hp": sweep_space.to_domains(space)}, config, keys
+    return {"hp": sweep_space.to_domains(space)}, config, keys, points
 
 
 def search_point(point: dict[str, Any]) -> dict[str, Any]:
@@ -300,7 +302,8 @@ def run_sweep(options: SweepOptions, callbacks: Sequence[tune.Callback] = ()) ->
     config, columns = tune.TuneConfig(), {key: key for key in ("algo", "env", "seed")}
     if options.tune and not exists:
         space = {"algo": options.algos[0], "env": options.envs[0], "seed": options.seeds[0]}
-        extra, config, keys = _search(options, settings)
+        extra, config, keys, points = _search(options, settings)
+        sweep_summary.write_starts(points, folder)
         space |= extra
         columns = {"hp/" + key.replace(".", "/"): key.rsplit(".", 1)[-1] for key in keys}
 
@@ -336,7 +339,8 @@ def run_sweep(options: SweepOptions, callbacks: Sequence[tune.Callback] = ()) ->
         if started_ray:
             ray.shutdown()
 
-    table = sweep_summary.rows(sweep_summary.results_of(results), interrupted=stop.requested.is_set())
+    table = sweep_summary.rows(sweep_summary.results_of(results), interrupted=stop.requested.is_set(),
+                               starts=sweep_summary.read_starts(folder) if options.tune else None)
     summary = sweep_summary.write(table, folder)
     print("\n" + sweep_summary.markdown(table) + f"\nsummary      {summary}", flush=True)
     best = sweep_summary.write_best(sweep_summary.results_of(results), folder, name) if options.tune else None

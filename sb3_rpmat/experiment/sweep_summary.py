@@ -1,9 +1,11 @@
 """What a sweep leaves in its folder: the summary table and, for a search, the best configuration.
 
 ``summary.md`` / ``summary.csv``: one row per trial (config, status, final return = its last
-evaluation, env-steps/s, wall time, run folder). ``best.yml``: the best finished trial's
-resolved hyperparameters (its ``config.yml``) as a section that ``train.py -conf`` reads; the
-same result as ``--hyperparams`` pairs is in the file's header and in :attr:`Best.command`.
+evaluation, env-steps/s, wall time, run folder; in a search also where its point came from: the
+preset's settings, a ``start:`` point of the space file, or Optuna, from ``start_points.yml``).
+``best.yml``: the best finished trial's resolved hyperparameters (its ``config.yml``) as a
+section that ``train.py -conf`` reads; the same result as ``--hyperparams`` pairs is in the
+file's header and in :attr:`Best.command`.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ class Row:
     steps_per_s: float | None
     wall_s: float | None
     run_dir: str | None
+    origin: str = ""  # a search's: "preset", "start <k>" or "sampled"; a grid's: ""
 
 
 def _flat(values: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -73,8 +76,42 @@ def results_of(grid: ResultGrid) -> list[Result]:
     return [grid[i] for i in range(len(grid))]
 
 
-def rows(results: Iterable[Result], interrupted: bool = False) -> list[Row]:
-    """The summary rows, in trial order; ``interrupted``: the sweep was stopped (unfinished trials go on later)."""
+STARTS_FILE = "start_points.yml"
+
+
+def write_starts(points: Sequence[tuple[str, Mapping[str, Any]]], folder: Path) -> Path:
+    """``start_points.yml``: the points a search trains first, ``{label: {dotted key: value}}``."""
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / STARTS_FILE
+    path.write_text(yaml.safe_dump({label: dict(point) for label, point in points}, sort_keys=False))
+    return path
+
+
+def read_starts(folder: Path) -> dict[str, dict[str, Any]]:
+    """What :func:`write_starts` wrote (empty if nothing was)."""
+    path = folder / STARTS_FILE
+    return (yaml.safe_load(path.read_text()) or {}) if path.is_file() else {}
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, float) or isinstance(b, float):
+        return isinstance(a, (int, float)) and isinstance(b, (int, float)) and math.isclose(a, b, rel_tol=1e-9)
+    return a == b
+
+
+def origin(hp: Mapping[str, Any], starts: Mapping[str, Mapping[str, Any]]) -> str:
+    """The label of the start point equal to the sampled ``hp`` (nested), else ``"sampled"``."""
+    flat = _flat(hp)
+    for label, point in starts.items():
+        if set(point) == set(flat) and all(_same(point[k], flat[k]) for k in point):
+            return label
+    return "sampled"
+
+
+def rows(results: Iterable[Result], interrupted: bool = False,
+         starts: Mapping[str, Mapping[str, Any]] | None = None) -> list[Row]:
+    """The summary rows, in trial order (a search's start points first); ``interrupted``: the sweep
+    was stopped (unfinished trials go on later); ``starts``: a search's start points (:func:`read_starts`)."""
     out = []
     for result in results:
         metrics = result.metrics or {}
@@ -85,8 +122,10 @@ def rows(results: Iterable[Result], interrupted: bool = False) -> list[Row]:
             status=_status(result, interrupted), timesteps=metrics.get("timesteps"),
             final_return=float(ret) if ret is not None and math.isfinite(ret) else None,
             steps_per_s=metrics.get("env_steps_per_s"), wall_s=metrics.get("wall_s"), run_dir=metrics.get("run_dir"),
+            origin="" if starts is None else origin((result.config or {}).get("hp") or {}, starts),
         ))
-    return sorted(out, key=lambda r: r.trial.rsplit("_", 1)[-1])  # trial order
+    first = {label: k for k, label in enumerate(starts or {})}
+    return sorted(out, key=lambda r: (first.get(r.origin, len(first)), r.trial.rsplit("_", 1)[-1]))
 
 
 def _fmt(value: float | int | None, spec: str) -> str:
@@ -94,12 +133,13 @@ def _fmt(value: float | int | None, spec: str) -> str:
 
 
 def markdown(table: Sequence[Row]) -> str:
-    lines = ["| trial | config | status | steps | final return | env-steps/s | wall time (s) | run folder |",
-             "|---|---|---|---|---|---|---|---|"]
+    search = any(r.origin for r in table)
+    lines = ["| trial |" + (" from |" if search else "") + " config | status | steps | final return | env-steps/s "
+             "| wall time (s) | run folder |", "|---|---|---|---|---|---|---|---|" + ("---|" if search else "")]
     for r in table:
-        lines.append(f"| {r.trial} | {r.config} | {r.status} | {_fmt(r.timesteps, 'd')} "
-                     f"| {_fmt(r.final_return, '.3f')} | {_fmt(r.steps_per_s, '.0f')} | {_fmt(r.wall_s, '.1f')} "
-                     f"| {r.run_dir or '–'} |")
+        lines.append(f"| {r.trial} |" + (f" {r.origin} |" if search else "") + f" {r.config} | {r.status} "
+                     f"| {_fmt(r.timesteps, 'd')} | {_fmt(r.final_return, '.3f')} | {_fmt(r.steps_per_s, '.0f')} "
+                     f"| {_fmt(r.wall_s, '.1f')} | {r.run_dir or '–'} |")
     return "\n".join(lines) + "\n"
 
 
@@ -110,10 +150,10 @@ def write(table: Sequence[Row], folder: Path) -> Path:
     with open(folder / "summary.csv", "w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(["trial", "config", "status", "timesteps", "final_return", "env_steps_per_s", "wall_s",
-                         "run_dir"])
+                         "run_dir", "origin"])
         for r in table:
             writer.writerow([r.trial, r.config, r.status, r.timesteps, r.final_return, r.steps_per_s, r.wall_s,
-                             r.run_dir])
+                             r.run_dir, r.origin])
     return folder / "summary.md"
 
 
