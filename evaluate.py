@@ -57,6 +57,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     arg("--report", nargs="+", default=None, metavar="DIR", help="comparison report over these run folders / log roots")
     arg("--metric", choices=sorted(report.METRICS), default="return",
         help="what the report compares: evaluation return, or success (SMAX win / GRF score rate)")
+    arg("--no-published", action="store_true",
+        help="report: leave out the papers' published curves (drawn and listed for ant8x1 and halfcheetah6x1)")
     arg("--out", default="report", help="folder for the report's report.md, learning_curves.png, final_scores.csv")
     return parser.parse_args(argv)
 
@@ -66,7 +68,7 @@ def run(args: argparse.Namespace) -> dict:
     # 1. comparison report over many run folders
     if args.report:
         try:
-            result = report.build_report(args.report, args.out, metric=args.metric)
+            result = report.build_report(args.report, args.out, metric=args.metric, published=not args.no_published)
         except FileNotFoundError as exc:
             raise ExperimentError(str(exc)) from None
         print(result["markdown"])

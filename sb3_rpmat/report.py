@@ -9,7 +9,9 @@
   resamples whole runs (a run's evaluations are not independent of each other), where there are
   at least ``min_runs_iqm`` runs. Implemented here with numpy (no rliable dependency).
 * Learning curves: the mean evaluation score over runs against env steps, with a bootstrap 95%
-  confidence band of that mean, one panel per env.
+  confidence band of that mean, one panel per env; where papers published curves for the env
+  (:mod:`sb3_rpmat.published`), their points up to the runs' last step are drawn beside them (grey)
+  and listed under the table.
 
 The score is the evaluation return, or with ``metric="success"`` the success rate that
 ``EvalCallback`` saves as ``successes`` (train.py maps SMAX's ``won`` and GRF's ``score`` to it):
@@ -29,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+
+from sb3_rpmat import published as published_curves
 
 LAST_N = 5
 METRICS = {"return": "return", "success": "success rate"}
@@ -187,6 +191,30 @@ def markdown_table(rows: Sequence[Row], last: int = LAST_N, metric: str = "retur
     return "\n".join(lines)
 
 
+def _published(runs: Sequence[Run], env: str, metric: str) -> list[published_curves.Curve]:
+    """The published curves of ``env`` up to the last step its runs reached (returns only)."""
+    steps = [float(r.timesteps[-1]) for r in runs if r.env == env]
+    return published_curves.within(env, max(steps) * 1.02) if metric == "return" and steps else []
+
+
+def published_table(runs: Sequence[Run], metric: str = "return") -> str:
+    """Markdown: the published returns of the runs' envs at the steps the runs reached ("" if none)."""
+    lines: list[str] = []
+    for env in sorted({r.env for r in runs}):
+        curves = _published(runs, env, metric)
+        if not curves:
+            continue
+        steps = sorted({step for c in curves for step, _ in c.points})
+        lines += ["", f"Published on {env} (read off the papers' plots, ≈ ±200; `sb3_rpmat/published.py`):", "",
+                  "| algorithm | source | " + " | ".join(steps_label(x) for x in steps) + " |",
+                  "|---|---|" + "---|" * len(steps)]
+        for c in curves:
+            at = dict(c.points)
+            lines.append(f"| {c.algo} | {c.source} | "
+                         + " | ".join(f"{at[x]:,.0f}" if x in at else "–" for x in steps) + " |")
+    return "\n".join(lines[1:])
+
+
 def steps_label(x: float, _pos: object = None) -> str:
     """Axis label for a step count: 150000 -> ``150k``, 2000000 -> ``2M``."""
     for scale, suffix in ((1e6, "M"), (1e3, "k")):
@@ -196,8 +224,9 @@ def steps_label(x: float, _pos: object = None) -> str:
 
 
 def plot_curves(runs: Sequence[Run], path: str | Path, n_boot: int = 1000, seed: int = 0,
-                metric: str = "return") -> Path:
-    """Learning curves: mean over runs and a bootstrap 95% band, one panel per env."""
+                metric: str = "return", published: bool = True) -> Path:
+    """Learning curves: mean over runs and a bootstrap 95% band, one panel per env (with
+    ``published``, the papers' curves up to the runs' last step, grey)."""
     try:
         from matplotlib.figure import Figure  # no pyplot: leaves the user's backend alone
         from matplotlib.ticker import FuncFormatter, MaxNLocator
@@ -216,6 +245,9 @@ def plot_curves(runs: Sequence[Run], path: str | Path, n_boot: int = 1000, seed:
                 boot = values[rng.integers(len(values), size=(n_boot, len(values)))].mean(axis=1)  # (n_boot, T)
                 low, high = np.quantile(boot, [0.025, 0.975], axis=0)
                 ax.fill_between(grid, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
+        for curve, marker in zip(_published(runs, env, metric) if published else [], "osD^v"):
+            xs, ys = zip(*curve.points)
+            ax.plot(xs, ys, linestyle=":", marker=marker, color="0.35", markerfacecolor="none", label=curve.label)
         ax.set_title(env)
         ax.set_xlabel("env steps")
         ax.xaxis.set_major_locator(MaxNLocator(6))
@@ -229,18 +261,19 @@ def plot_curves(runs: Sequence[Run], path: str | Path, n_boot: int = 1000, seed:
 
 
 def build_report(paths: Iterable[str | Path], out_dir: str | Path, last: int = LAST_N, min_runs_iqm: int = 3,
-                 seed: int = 0, metric: str = "return") -> dict[str, Path | str | list[Row]]:
+                 seed: int = 0, metric: str = "return", published: bool = True) -> dict[str, Path | str | list[Row]]:
     """Write ``report.md``, ``learning_curves.png`` and ``final_scores.csv`` into ``out_dir``.
 
     :param paths: run folders, or folders above them (``logs/``, ``logs/<algo>``)
     :param metric: ``"return"`` or ``"success"`` (win / score rate)
+    :param published: draw and list the papers' curves for the envs that have them
     :return: ``{"markdown": text, "rows": rows, "report": path, "curves": path, "scores": path}``
     """
     runs = find_runs(paths, metric)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = summarize(runs, last, min_runs_iqm, seed=seed)
-    curves = plot_curves(runs, out / "learning_curves.png", seed=seed, metric=metric)
+    curves = plot_curves(runs, out / "learning_curves.png", seed=seed, metric=metric, published=published)
     scores = out / "final_scores.csv"
     with open(scores, "w", newline="") as fh:
         writer = csv.writer(fh)
@@ -248,8 +281,9 @@ def build_report(paths: Iterable[str | Path], out_dir: str | Path, last: int = L
         for run in sorted(runs, key=lambda r: (r.env, r.algo, str(r.path))):
             writer.writerow([run.env, run.algo, run.seed, run.path, len(run.values), int(run.timesteps[-1]),
                              f"{run.final(last):.6g}"])
+    others = published_table(runs, metric) if published else ""
     text = "\n".join(["# Comparison report", "", markdown_table(rows, last, metric), "",
-                      f"![learning curves]({curves.name})", ""])
+                      *([others, ""] if others else []), f"![learning curves]({curves.name})", ""])
     report = out / "report.md"
     report.write_text(text)
     return {"markdown": text, "rows": rows, "report": report, "curves": curves, "scores": scores}

@@ -141,3 +141,24 @@ def test_step_labels_are_short():
 
     assert [steps_label(x) for x in (0, 500, 25_000, 125_000, 2_000_000, 1_500_000)] == [
         "0", "500", "25k", "125k", "2M", "1.5M"]
+
+
+def test_published_curves_are_listed_up_to_the_steps_the_runs_reached(tmp_path):
+    from sb3_rpmat.published import PUBLISHED
+
+    steps = np.arange(1, 21) * 100_000  # 100k ... 2M
+    write_run(tmp_path / "long", "rpmat", "halfcheetah6x1", 1, np.ones((20, 2)), timesteps=steps)
+    write_run(tmp_path / "short", "rpmat", "ant8x1", 1, np.ones((10, 2)), timesteps=steps[:10])  # to 1M
+    write_run(tmp_path / "short", "mappo", "order_game", 1, np.ones((10, 2)))
+    text = report.published_table(report.find_runs([tmp_path]))
+    sections = {part.split(" (", 1)[0]: part for part in text.split("Published on ")[1:]}
+    assert set(sections) == {"ant8x1", "halfcheetah6x1"}  # none for the order game
+    mat = next(c for c in PUBLISHED["halfcheetah6x1"] if c.algo == "MAT")
+    assert f"| MAT | {mat.source} | {dict(mat.points)[1_000_000]:,.0f} | {dict(mat.points)[2_000_000]:,.0f} |" \
+        in sections["halfcheetah6x1"]
+    assert "| 1M |" in sections["ant8x1"] and "2M" not in sections["ant8x1"]  # the Ant run stopped at 1M
+    # the report carries the table unless asked not to; a success-rate report never does
+    out = report.build_report([tmp_path / "short"], tmp_path / "rep")
+    assert "Published on ant8x1" in out["markdown"]
+    assert "Published" not in report.build_report([tmp_path / "short"], tmp_path / "rep2", published=False)["markdown"]
+    assert report.published_table(report.find_runs([tmp_path]), metric="success") == ""
