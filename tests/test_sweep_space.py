@@ -12,6 +12,7 @@ from sb3_rpmat.experiment.sweep_space import (
     _read_space,
     check_space,
     fix_keys,
+    flatten,
     load_space,
     start_points,
 )
@@ -132,7 +133,5 @@ def test_optuna_trains_the_start_points_first():
     search.set_search_properties("eval_return", "max", {"algo": "rpmat", "seed": 0, "hp": to_domains(space)})
     suggested = [search.suggest(f"trial_{k}")["hp"] for k in range(3)]
     for (_, point), got in zip(points, suggested):
-        flat = {**{k: v for k, v in got.items() if k != "policy_kwargs"},
-                **{f"policy_kwargs.{k}": v for k, v in got["policy_kwargs"].items()}}
-        assert flat == point
+        assert flatten(got) == point
     assert suggested[2]["learning_rate"] not in (points[0][1]["learning_rate"], points[1][1]["learning_rate"])

@@ -108,6 +108,17 @@ def leaves(space: Mapping[str, Any], prefix: str = "") -> list[tuple[str, Mappin
     return out
 
 
+def flatten(values: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested values -> dotted keys (``{"policy_kwargs": {"n_roles": 4}}`` -> ``{"policy_kwargs.n_roles": 4}``)."""
+    out: dict[str, Any] = {}
+    for key, value in values.items():
+        if isinstance(value, Mapping):
+            out |= flatten(value, f"{prefix}{key}.")
+        else:
+            out[prefix + key] = value
+    return out
+
+
 def parse_rollout(text: Any) -> tuple[int, int]:
     """``"8x500"`` -> ``(n_envs, n_steps)``."""
     try:
@@ -292,7 +303,7 @@ def start_points(algo: str, env: str, space: Mapping[str, Any], base: Mapping[st
         raise ExperimentError(f"{where}: {env}: {START_KEY} must be a list of mappings of the space's keys")
     for k, point in enumerate(given, 1):
         full = dict(preset or {})
-        for key, value in _flatten(point):
+        for key, value in flatten(point).items():
             if key not in searched:
                 raise ExperimentError(f"{where}: {env}: start point {k}: {key} is not searched "
                                       f"(the space: {', '.join(searched)})")
@@ -308,13 +319,3 @@ def start_points(algo: str, env: str, space: Mapping[str, Any], base: Mapping[st
                                   "(the preset's settings are not a point of this space)")
         points.append((f"start {k}", full))
     return points, notes
-
-
-def _flatten(point: Mapping[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
-    out = []
-    for key, value in point.items():
-        if isinstance(value, Mapping):
-            out += _flatten(value, f"{prefix}{key}.")
-        else:
-            out.append((prefix + key, value))
-    return out

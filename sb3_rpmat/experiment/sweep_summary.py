@@ -21,6 +21,7 @@ from typing import Any
 import yaml
 from ray.tune import Result, ResultGrid
 
+from sb3_rpmat.experiment.sweep_space import flatten
 from sb3_rpmat.experiment.sweep_trial import STATE_FILE, format_pairs
 
 
@@ -39,16 +40,6 @@ class Row:
     origin: str = ""  # a search's: "preset", "start <k>" or "sampled"; a grid's: ""
 
 
-def _flat(values: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for key, value in values.items():
-        if isinstance(value, Mapping):
-            out |= _flat(value, f"{prefix}{key}.")
-        else:
-            out[prefix + key] = value
-    return out
-
-
 def trial_name(config: Mapping[str, Any], trial_id: str) -> str:
     """``rpmat_order_game_s0_00003``: algo, env, seed and the trial's number."""
     return f"{config.get('algo')}_{config.get('env')}_s{config.get('seed')}_{trial_id.rsplit('_', 1)[-1]}"
@@ -57,7 +48,7 @@ def trial_name(config: Mapping[str, Any], trial_id: str) -> str:
 def describe(config: Mapping[str, Any]) -> str:
     """``algo env seed`` and, in a search, the sampled values: ``rpmat order_game seed 0 learning_rate=3.1e-04``."""
     words = [str(config.get("algo")), str(config.get("env")), f"seed {config.get('seed')}"]
-    for key, value in _flat(config.get("hp") or {}).items():
+    for key, value in flatten(config.get("hp") or {}).items():
         words.append(f"{key}={value:.3g}" if isinstance(value, float) else f"{key}={value}")
     return " ".join(words)
 
@@ -101,7 +92,7 @@ def _same(a: Any, b: Any) -> bool:
 
 def origin(hp: Mapping[str, Any], starts: Mapping[str, Mapping[str, Any]]) -> str:
     """The label of the start point equal to the sampled ``hp`` (nested), else ``"sampled"``."""
-    flat = _flat(hp)
+    flat = flatten(hp)
     for label, point in starts.items():
         if set(point) == set(flat) and all(_same(point[k], flat[k]) for k in point):
             return label
