@@ -135,3 +135,28 @@ def test_optuna_trains_the_start_points_first():
     for (_, point), got in zip(points, suggested):
         assert flatten(got) == point
     assert suggested[2]["learning_rate"] not in (points[0][1]["learning_rate"], points[1][1]["learning_rate"])
+
+
+def test_a_stopped_sweep_keeps_ashas_stopped_trials_apart_from_the_interrupted_ones(tmp_path):
+    pytest.importorskip("ray.tune", reason="needs ray[tune]: pip install -e '.[sweep]'")
+    import json
+
+    from ray.tune import Result
+
+    from sb3_rpmat.experiment import sweep_summary
+    from sb3_rpmat.experiment.sweep_trial import STATE_FILE
+
+    results = []
+    for k, state in enumerate(["stopped", "interrupted", "running"]):
+        run_dir = tmp_path / f"run_{k}"
+        run_dir.mkdir()
+        (run_dir / STATE_FILE).write_text(json.dumps({"status": state}))
+        metrics = {"trial_id": f"t_0000{k}", "timesteps": 1000 * (k + 1), "eval_return": 1.0, "run_dir": str(run_dir)}
+        results.append(Result(metrics=metrics, checkpoint=None, error=None, path=str(run_dir)))
+    done = {"trial_id": "t_00003", "finished": True, "timesteps": 4000, "eval_return": 2.0, "run_dir": None}
+    results.append(Result(metrics=done, checkpoint=None, error=None, path=str(tmp_path / "run_3")))
+    results.append(Result(metrics={}, checkpoint=None, error=None, path=str(tmp_path / "run_4")))
+    status = [row.status for row in sweep_summary.rows(results, interrupted=True)]
+    assert status == ["stopped early", "interrupted", "interrupted", "finished", "not run"]
+    # a sweep that ran to its end calls every unfinished trial with metrics stopped early (ASHA)
+    assert [row.status for row in sweep_summary.rows(results[:3])] == ["stopped early"] * 3

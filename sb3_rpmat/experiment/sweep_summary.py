@@ -11,6 +11,7 @@ file's header and in :attr:`Best.command`.
 from __future__ import annotations
 
 import csv
+import json
 import math
 import shlex
 from collections.abc import Iterable, Mapping, Sequence
@@ -53,13 +54,24 @@ def describe(config: Mapping[str, Any]) -> str:
     return " ".join(words)
 
 
+def _trial_state(run_dir: Any) -> str | None:
+    """The status a trial last wrote in its run folder's state file (``stopped`` = ASHA's), if any."""
+    try:
+        return json.loads((Path(run_dir) / STATE_FILE).read_text()).get("status")
+    except (TypeError, OSError, ValueError, AttributeError):
+        return None
+
+
 def _status(result: Result, interrupted: bool) -> str:
     metrics = result.metrics or {}
     if result.error is not None:
         return "error"
     if metrics.get("finished"):
         return "finished"
-    return ("interrupted" if interrupted else "stopped early") if metrics else "not run"
+    if not metrics:
+        return "not run"
+    # in a stopped sweep, a trial that ASHA had already stopped stays "stopped early"
+    return "interrupted" if interrupted and _trial_state(metrics.get("run_dir")) != "stopped" else "stopped early"
 
 
 def results_of(grid: ResultGrid) -> list[Result]:
