@@ -16,7 +16,11 @@ from typing import Any
 import gymnasium
 import numpy as np
 from gymnasium import spaces
-from gymnasium_robotics.envs.multiagent_mujoco.mujoco_multi import MultiAgentMujocoEnv
+
+from envs.notices import quiet_robotics
+
+quiet_robotics()  # without its Adroit notice
+from gymnasium_robotics.envs.multiagent_mujoco.mujoco_multi import MultiAgentMujocoEnv  # noqa: E402
 
 
 class _KeepObs(gymnasium.Wrapper):

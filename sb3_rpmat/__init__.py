@@ -1,5 +1,6 @@
 """sb3-rpmat: the Role-Guided Prioritized Multi-Agent Transformer for Stable-Baselines3."""
 
+from sb3_rpmat import _quiet  # noqa: F401  (first: drops an import-time notice, envs/notices.py)
 from sb3_rpmat.common.batched_subproc import BatchedSubprocVecEnv, batched_layout
 from sb3_rpmat.distributions import PlackettLuce
 from sb3_rpmat.mappo import IPPOPolicy, MAPPOPolicy

@@ -535,3 +535,27 @@ def test_rendering_follows_the_body(scenario, conf):
         pytest.skip(f"headless rendering unavailable: {exc}")
     assert free < 50
     assert body_pixels() > 500
+
+
+def test_import_quietly_drops_only_the_published_notice(tmp_path, monkeypatch, capsys) -> None:
+    from envs.notices import import_quietly
+
+    (tmp_path / "noisy_pkg.py").write_text(
+        "import sys\nprint('NOTICE: old package', file=sys.stderr)\nprint('a real warning', file=sys.stderr)\n"
+    )
+    broken = "import sys\nprint('why it broke', file=sys.stderr)\nraise ImportError('x')\n"
+    (tmp_path / "broken_pkg.py").write_text(broken)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    module = import_quietly("noisy_pkg", lambda m: "NOTICE: old package")
+    assert module.__name__ == "noisy_pkg"
+    assert capsys.readouterr().err == "a real warning\n"
+    with pytest.raises(ImportError):
+        import_quietly("broken_pkg", lambda m: None)
+    assert "why it broke" in capsys.readouterr().err
+
+
+def test_importing_the_package_prints_no_third_party_notice() -> None:
+    """gym's 'unmaintained' notice (football extra) and gymnasium-robotics' Adroit notice are dropped."""
+    code = "import sb3_rpmat, stable_baselines3, envs.mamujoco, gymnasium_robotics"
+    err = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stderr
+    assert "unmaintained" not in err and "AdroitHand" not in err, err

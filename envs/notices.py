@@ -1,0 +1,73 @@
+"""Third-party notices printed at import time that do not concern this project's users.
+
+Two imports print a notice on stderr in every run:
+
+- ``gym`` 0.25 (installed by the football extra, and imported by Stable-Baselines3 whenever it is
+  present) says that Gym is unmaintained; only gfootball uses it here.
+- ``gymnasium_robotics`` 1.4 says that the Adroit hand rewards changed; only its MaMuJoCo is used.
+
+:func:`import_quietly` imports a module with stderr captured and drops exactly the notice the
+package itself publishes for the installed version; anything else printed is passed on.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import io
+import sys
+from collections.abc import Callable
+from types import ModuleType
+
+
+def import_quietly(name: str, notice: Callable[[ModuleType], str | None]) -> ModuleType:
+    """Import ``name``, dropping the text ``notice(module)`` (one ``print``) from what it wrote on stderr."""
+    if name in sys.modules:
+        return sys.modules[name]
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            module = importlib.import_module(name)
+    except BaseException:
+        sys.stderr.write(captured.getvalue())
+        raise
+    text, known = captured.getvalue(), notice(module)
+    if known:
+        text = text.replace(known + "\n", "", 1)
+    sys.stderr.write(text)
+    return module
+
+
+def _gym_notice(module: ModuleType) -> str | None:
+    from gym_notices.notices import notices
+
+    return notices.get(getattr(module, "__version__", ""))
+
+
+def _robotics_notice(module: ModuleType) -> str | None:
+    from farama_notifications import notifications
+
+    return (notifications.get("gymnasium_robotics") or {}).get(getattr(module, "__version__", ""))
+
+
+def _guarded(notice: Callable[[ModuleType], str | None]) -> Callable[[ModuleType], str | None]:
+    def find(module: ModuleType) -> str | None:
+        try:
+            return notice(module)
+        except Exception:  # the notice packages changed or are absent: print whatever was printed
+            return None
+
+    return find
+
+
+def quiet_gym() -> None:
+    """Import ``gym`` without its notice if it is installed (before Stable-Baselines3 does)."""
+    try:
+        import_quietly("gym", _guarded(_gym_notice))
+    except ImportError:
+        pass
+
+
+def quiet_robotics() -> ModuleType:
+    """Import ``gymnasium_robotics`` without its Adroit notice."""
+    return import_quietly("gymnasium_robotics", _guarded(_robotics_notice))

@@ -1,0 +1,5 @@
+"""Imported first by the package, so that gym's notice is dropped before Stable-Baselines3 imports gym."""
+
+from envs.notices import quiet_gym
+
+quiet_gym()
