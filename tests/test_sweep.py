@@ -64,32 +64,23 @@ def steps_of(run_dir: Path) -> int:
     return PPO.load(run_dir / f"{config['env']}.zip", device="cpu").num_timesteps
 
 
-BUSY = "import time; t = time.perf_counter(); sum(range(20_000_000)); print(time.perf_counter() - t)"
-
-
-#: Ray starts its workers (where the trials run) at niceness 15: the probe runs at the same, so any
-#: other job on the machine, even a niced one, shows up as a lost core
-RAY_WORKER_NICENESS = 15
-
-
-def parallel_slowdown() -> float:
-    """How much slower two CPU-bound processes run side by side than one alone (1.0: two free cores),
-    at the niceness of Ray's workers."""
-    def run(n: int) -> float:
-        procs = [subprocess.Popen([sys.executable, "-c", BUSY], stdout=subprocess.PIPE, text=True,
-                                  preexec_fn=lambda: os.nice(RAY_WORKER_NICENESS)) for _ in range(n)]
-        return max(float(p.communicate()[0]) for p in procs)
-    alone = min(run(1) for _ in range(2))
-    return run(2) / alone
+def most_at_once(folders: list[Path]) -> int:
+    """The most runs alive at one moment: each run lives from its config.yml (written first) to its final zip."""
+    events = []
+    for run_dir in folders:
+        env = yaml.safe_load((run_dir / "config.yml").read_text())["env"]
+        events += [((run_dir / "config.yml").stat().st_mtime, 1), ((run_dir / f"{env}.zip").stat().st_mtime, -1)]
+    alive = most = 0
+    for _, change in sorted(events, key=lambda e: (e[0], e[1])):  # an end before a start at the same instant
+        alive += change
+        most = max(most, alive)
+    return most
 
 
 @pytest.mark.slow
-def test_grid_two_at_a_time_takes_at_most_065_of_one_after_another(local_ray, tmp_path):
-    """2 algos x 2 envs x 2 seeds: the same eight runs with one and with two trials at a time."""
-    slowdown = parallel_slowdown()
-    if slowdown > 1.25:  # another job holds a core: no schedule can halve the time then
-        pytest.skip(f"this machine does not run two processes in parallel now: side by side each took "
-                    f"{slowdown:.2f}x as long as alone")
+def test_grid_runs_as_many_trials_at_a_time_as_asked(local_ray, tmp_path):
+    """2 algos x 2 envs x 2 seeds: the same eight runs one and two at a time (2 CPUs). How much faster two
+    at a time is depends on the load, so the wall times are printed, not asserted."""
     options = dict(algos=["rpmat", "mappo"], envs=["order_game", "spread"], seeds=[0, 1], n_timesteps=2048)
     walls = {}
     for concurrent in (1, 2):
@@ -101,9 +92,8 @@ def test_grid_two_at_a_time_takes_at_most_065_of_one_after_another(local_ray, tm
                                                   for e in ("order_game", "spread") for s in (0, 1)}
         folders = run_folders(tmp_path / f"c{concurrent}")
         assert len(folders) == 8 and all(steps_of(p) == 2048 for p in folders)
-    ratio = walls[2] / walls[1]
-    print(f"grid of 8: one at a time {walls[1]:.1f} s, two at a time {walls[2]:.1f} s, ratio {ratio:.2f}")
-    assert ratio <= 0.65, walls
+        assert most_at_once(folders) == concurrent
+    print(f"grid of 8: one at a time {walls[1]:.1f} s, two at a time {walls[2]:.1f} s, ratio {walls[2] / walls[1]:.2f}")
 
 
 class KillWorkerOnce(Callback):
