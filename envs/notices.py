@@ -21,7 +21,8 @@ from types import ModuleType
 
 
 def import_quietly(name: str, notice: Callable[[ModuleType], str | None]) -> ModuleType:
-    """Import ``name``, dropping the text ``notice(module)`` (one ``print``) from what it wrote on stderr."""
+    """Import ``name``, dropping the text ``notice(module)`` (one ``print``; nothing if it fails) from what it wrote
+    on stderr."""
     if name in sys.modules:
         return sys.modules[name]
     captured = io.StringIO()
@@ -31,7 +32,11 @@ def import_quietly(name: str, notice: Callable[[ModuleType], str | None]) -> Mod
     except BaseException:
         sys.stderr.write(captured.getvalue())
         raise
-    text, known = captured.getvalue(), notice(module)
+    text = captured.getvalue()
+    try:
+        known = notice(module)
+    except Exception:  # the notice packages changed or are absent: pass on whatever was printed
+        known = None
     if known:
         text = text.replace(known + "\n", "", 1)
     sys.stderr.write(text)
@@ -50,24 +55,14 @@ def _robotics_notice(module: ModuleType) -> str | None:
     return (notifications.get("gymnasium_robotics") or {}).get(getattr(module, "__version__", ""))
 
 
-def _guarded(notice: Callable[[ModuleType], str | None]) -> Callable[[ModuleType], str | None]:
-    def find(module: ModuleType) -> str | None:
-        try:
-            return notice(module)
-        except Exception:  # the notice packages changed or are absent: print whatever was printed
-            return None
-
-    return find
-
-
 def quiet_gym() -> None:
     """Import ``gym`` without its notice if it is installed (before Stable-Baselines3 does)."""
     try:
-        import_quietly("gym", _guarded(_gym_notice))
+        import_quietly("gym", _gym_notice)
     except ImportError:
         pass
 
 
-def quiet_robotics() -> ModuleType:
+def quiet_robotics() -> None:
     """Import ``gymnasium_robotics`` without its Adroit notice."""
-    return import_quietly("gymnasium_robotics", _guarded(_robotics_notice))
+    import_quietly("gymnasium_robotics", _robotics_notice)

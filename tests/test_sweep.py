@@ -71,7 +71,7 @@ def most_at_once(folders: list[Path]) -> int:
         env = yaml.safe_load((run_dir / "config.yml").read_text())["env"]
         events += [((run_dir / "config.yml").stat().st_mtime, 1), ((run_dir / f"{env}.zip").stat().st_mtime, -1)]
     alive = most = 0
-    for _, change in sorted(events, key=lambda e: (e[0], e[1])):  # an end before a start at the same instant
+    for _, change in sorted(events):  # at the same instant an end (-1) sorts before a start
         alive += change
         most = max(most, alive)
     return most

@@ -11,7 +11,6 @@ file's header and in :attr:`Best.command`.
 from __future__ import annotations
 
 import csv
-import json
 import math
 import shlex
 from collections.abc import Iterable, Mapping, Sequence
@@ -23,7 +22,7 @@ import yaml
 from ray.tune import Result, ResultGrid
 
 from sb3_rpmat.experiment.sweep_space import flatten
-from sb3_rpmat.experiment.sweep_trial import STATE_FILE, format_pairs
+from sb3_rpmat.experiment.sweep_trial import STATE_FILE, format_pairs, read_state
 
 
 @dataclass
@@ -54,14 +53,6 @@ def describe(config: Mapping[str, Any]) -> str:
     return " ".join(words)
 
 
-def _trial_state(run_dir: Any) -> str | None:
-    """The status a trial last wrote in its run folder's state file (``stopped`` = ASHA's), if any."""
-    try:
-        return json.loads((Path(run_dir) / STATE_FILE).read_text()).get("status")
-    except (TypeError, OSError, ValueError, AttributeError):
-        return None
-
-
 def _status(result: Result, interrupted: bool) -> str:
     metrics = result.metrics or {}
     if result.error is not None:
@@ -71,7 +62,9 @@ def _status(result: Result, interrupted: bool) -> str:
     if not metrics:
         return "not run"
     # in a stopped sweep, a trial that ASHA had already stopped stays "stopped early"
-    return "interrupted" if interrupted and _trial_state(metrics.get("run_dir")) != "stopped" else "stopped early"
+    run_dir = metrics.get("run_dir")
+    state = read_state(Path(run_dir)) if run_dir else None
+    return "interrupted" if interrupted and (state or {}).get("status") != "stopped" else "stopped early"
 
 
 def results_of(grid: ResultGrid) -> list[Result]:

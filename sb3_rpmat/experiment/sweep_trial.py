@@ -52,6 +52,15 @@ STATE_FILE = "sweep.json"
 POLL_S = 1.0  # how often a training trial asks whether the sweep is stopping
 
 
+def read_state(run_dir: Path) -> dict[str, Any] | None:
+    """What a trial last wrote in ``run_dir``'s state file (status, key, clocks), or ``None`` if unreadable."""
+    try:
+        state = json.loads((run_dir / STATE_FILE).read_text())
+    except (OSError, ValueError):
+        return None
+    return state if isinstance(state, dict) else None
+
+
 @dataclass(frozen=True)
 class TrialSettings:
     """What every trial of a sweep shares (the train.py flags), sent to the workers.
@@ -294,16 +303,14 @@ class Trial(RunHooks):
         if checkpoint is not None:
             with checkpoint.as_directory() as folder:
                 state = json.loads((Path(folder) / STATE_FILE).read_text())
-            candidates = [Path(state.get("run_dir", "")) / STATE_FILE]
-        candidates += sorted(Path(self.settings.log_folder, self.algo).glob(f"{self.env}_*/{STATE_FILE}"))
-        for path in candidates:
-            try:
-                state = json.loads(path.read_text())
-            except (OSError, ValueError):
-                continue
-            if state.get("key") == self.key:
-                self.state = state
-                return path.parent
+            candidates = [Path(state.get("run_dir", ""))]
+        runs = Path(self.settings.log_folder, self.algo)
+        candidates += [path.parent for path in sorted(runs.glob(f"{self.env}_*/{STATE_FILE}"))]
+        for folder in candidates:
+            found = read_state(folder)
+            if found is not None and found.get("key") == self.key:
+                self.state = found
+                return folder
         return None
 
     def _fresh_argv(self) -> list[str]:
