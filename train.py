@@ -71,7 +71,7 @@ def run(args: argparse.Namespace, argv: list[str], hooks: experiment.RunHooks | 
         if args.hyperparams or args.env_kwargs or args.conf_file:
             raise ExperimentError("-i resumes with the run's config.yml: drop --hyperparams, --env-kwargs and -conf")
         algo, env_name, seed = config["algo"], config["env"], int(config["seed"])
-        hp, env_kwargs = config["hyperparams"], dict(config.get("env_kwargs") or {})
+        hp, env_kwargs = dict(config["hyperparams"]), dict(config.get("env_kwargs") or {})
         if args.n_timesteps is not None:
             hp["n_timesteps"] = args.n_timesteps
     else:
@@ -99,6 +99,8 @@ def run(args: argparse.Namespace, argv: list[str], hooks: experiment.RunHooks | 
         model = experiment.load_for_training(algo, checkpoint, args.device)
         if model.num_timesteps >= n_timesteps:
             raise ExperimentError(f"{checkpoint} already has {model.num_timesteps} steps; pass -n with a larger total")
+        if hp != config["hyperparams"]:  # -n: the run's total is now the new one (experiment.is_finished reads it)
+            experiment.save_config(run_dir, {**config, "hyperparams": hp})
     done_steps = model.num_timesteps if model is not None else 0
 
     # 3. envs: monitored training envs (+ normalisation), an evaluation env sharing the statistics

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -204,6 +205,26 @@ def test_resume_refuses_other_settings(tmp_path, capsys):
         with pytest.raises(SystemExit):
             train.main(["-i", str(result["path"]), "--no-progress", "--verbose", "0", *extra])
         assert message in capsys.readouterr().err
+
+
+
+def test_a_resume_to_a_larger_total_rewrites_it_and_the_old_final_zip_no_longer_counts(tmp_path):
+    args = ["--eval-freq", "0", "--save-freq", "0", "--no-progress", "--verbose", "0"]
+    tiny = [a for a in TINY if a not in ("--eval-freq", "128")]
+    first = train.main(["--algo", "mat", "-n", "64", "-f", str(tmp_path), *tiny, *args])
+    run_dir = first["run_dir"]
+    assert experiment.is_finished(run_dir)
+    copy = tmp_path / "copy" / "mat" / run_dir.name  # the 2M runs' workflow: copy a finished run, resume the copy
+    shutil.copytree(run_dir, copy)
+    second = train.main(["-i", str(copy / "order_game.zip"), "-n", "96", *args])
+    assert second["run_dir"] == copy and second["model"].num_timesteps >= 96
+    assert experiment.read_config(copy)["hyperparams"]["n_timesteps"] == 96
+    assert experiment.read_config(run_dir)["hyperparams"]["n_timesteps"] == 64  # the original is untouched
+    assert experiment.is_finished(copy)
+    shutil.copy(run_dir / "order_game.zip", copy / "order_game.zip")  # mid-resume: the final zip is the old one
+    assert not experiment.is_finished(copy)
+    (copy / "order_game.zip").write_bytes(b"not a zip")
+    assert not experiment.is_finished(copy) and experiment.saved_steps(copy / "order_game.zip") is None
 
 
 # ------------------------------------------------------------------------- hyperparameters

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import re
+import zipfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -66,6 +68,28 @@ def read_config(run_dir: Path) -> dict[str, Any]:
     if not isinstance(config, dict) or not {"algo", "env"} <= set(config):
         raise ExperimentError(f"{path} lacks 'algo' or 'env'")
     return config
+
+
+def saved_steps(model_zip: Path) -> int | None:
+    """``num_timesteps`` stored in an SB3 model zip (its ``data`` member; no torch load), ``None`` if unreadable."""
+    try:
+        with zipfile.ZipFile(model_zip) as archive:
+            return int(json.loads(archive.read("data"))["num_timesteps"])
+    except (OSError, KeyError, ValueError, TypeError, zipfile.BadZipFile):
+        return None
+
+
+def is_finished(run_dir: Path) -> bool:
+    """Whether a run reached its total: the final ``<env>.zip`` exists and holds at least
+    ``config.yml``'s ``n_timesteps`` (which a resume with ``-n`` rewrites). A run folder copied and
+    resumed to a larger total keeps its old final zip until the new run ends, and counts as unfinished."""
+    try:
+        config = read_config(run_dir)
+    except ExperimentError:
+        return False
+    steps = saved_steps(Path(run_dir) / f"{config['env']}.zip")
+    total = (config.get("hyperparams") or {}).get("n_timesteps")
+    return steps is not None and (total is None or steps >= int(float(total)))
 
 
 def vecnormalize_path(checkpoint: Path) -> Path:
