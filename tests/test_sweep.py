@@ -7,6 +7,7 @@ it needs the machine to itself (``pytest -p no:xdist tests/test_sweep.py -m slow
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -139,6 +140,10 @@ def test_second_invocation_of_the_same_grid_runs_nothing(local_ray, tmp_path):
     assert {p: (p / "evaluations.npz").stat().st_mtime_ns for p in folders} == stamps
     assert all(len((p / "command.txt").read_text().splitlines()) == 1 for p in folders)
     assert (second.folder / "summary.md").read_text().count("| finished |") == 2
+    # a rerun that asks for another concurrency would silently keep the old one: refused, nothing touched
+    with pytest.raises(sweep.ExperimentError, match=r"--concurrent 1 \(it started with None\)"):
+        sweep.run_sweep(dataclasses.replace(options, concurrent=1))
+    assert {p: (p / "evaluations.npz").stat().st_mtime_ns for p in folders} == stamps
 
 
 def test_search_writes_a_section_that_train_reproduces(local_ray, tmp_path):

@@ -213,6 +213,31 @@ def _sweep_name(options: SweepOptions, log_folder: Path) -> str:
     return "grid-" + hashlib.sha1(json.dumps(spec, sort_keys=True, default=str).encode()).hexdigest()[:8]
 
 
+#: what a sweep is started with and keeps: Tune restores its own schedule, searcher and concurrency,
+#: and the trials their own settings, so a resume that asks for other values would not get them
+STARTED_WITH = ("algos", "envs", "seeds", "tune", "trials", "space", "n_timesteps", "hyperparams", "env_kwargs",
+                "conf_file", "eval_freq", "eval_episodes", "save_freq", "vec_env", "cpus_per_trial",
+                "gpus_per_trial", "concurrent", "grace_period", "reduction_factor")
+OPTIONS_FILE = "options.json"
+
+
+def _started_with(options: SweepOptions) -> dict[str, Any]:
+    return json.loads(json.dumps({k: v for k, v in asdict(options).items() if k in STARTED_WITH}, default=str))
+
+
+def _check_resume(options: SweepOptions, folder: Path, name: str) -> None:
+    """Refuse to continue a sweep with other settings than it started with (``options.json``)."""
+    path = folder / OPTIONS_FILE
+    if not path.is_file():  # a sweep from before the file existed
+        return
+    saved, given = json.loads(path.read_text()), _started_with(options)
+    differ = [k for k in STARTED_WITH if k in saved and saved[k] != given[k]]
+    if differ:
+        flags = ", ".join(f"--{k.replace('_', '-')} {given[k]!r} (it started with {saved[k]!r})" for k in differ)
+        raise ExperimentError(f"sweep {name} continues with the settings it started with: drop or restore {flags}; "
+                              "--name starts another")
+
+
 def _check(options: SweepOptions) -> None:
     """Fail before Ray starts, with one line, on anything train.py would refuse."""
     if not options.algos or not options.envs or not options.seeds:
@@ -295,6 +320,11 @@ def run_sweep(options: SweepOptions, callbacks: Sequence[tune.Callback] = ()) ->
         raise ExperimentError(f"the search {name} exists ({experiment}): --resume continues it, --name starts another")
     if options.resume and not exists:
         raise ExperimentError(f"nothing to resume: no sweep {name} in {storage}")
+    if exists:
+        _check_resume(options, folder, name)
+    else:
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / OPTIONS_FILE).write_text(json.dumps(_started_with(options), indent=1) + "\n")
 
     space: dict[str, Any] = {"algo": tune.grid_search(list(dict.fromkeys(options.algos))),
                              "env": tune.grid_search(list(dict.fromkeys(options.envs))),
