@@ -31,7 +31,7 @@ pytest.importorskip("optuna", reason="the sweep tests need optuna: pip install -
 from ray.tune import Callback  # noqa: E402
 from stable_baselines3 import PPO  # noqa: E402
 
-from sb3_rpmat.experiment import load_hyperparams, sweep  # noqa: E402
+from sb3_rpmat.experiment import load_hyperparams, sweep, sweep_summary  # noqa: E402
 from sb3_rpmat.experiment.sweep_space import to_hyperparams  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -169,6 +169,13 @@ def test_search_writes_a_section_that_train_reproduces(local_ray, tmp_path):
     preset = load_hyperparams("rpmat", "order_game")
     assert f"learning_rate={preset['learning_rate']:.3g}" in result.rows[0].config.split()
     assert "| preset |" in (result.folder / "summary.md").read_text()
+    # curves.png draws each trial's own evaluations: the last point is the summary's final return
+    curves = sweep_summary.trial_curves(result.rows)
+    assert [row.trial for row, _ in curves] == [r.trial for r in result.rows]
+    for row, run in curves:
+        assert run.path == Path(row.run_dir) and run.timesteps[-1] == row.timesteps
+        assert run.values[-1] == pytest.approx(row.final_return)
+    assert (result.folder / "curves.png").stat().st_size > 10_000
 
     # -conf best.yml and the --hyperparams command both give a run with the trial's configuration
     conf = train.main(["--algo", "rpmat", "--env", "order_game", "--seed", "0", "-conf", str(best.path),

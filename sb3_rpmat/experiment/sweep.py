@@ -372,7 +372,9 @@ def run_sweep(options: SweepOptions, callbacks: Sequence[tune.Callback] = ()) ->
     table = sweep_summary.rows(sweep_summary.results_of(results), interrupted=stop.requested.is_set(),
                                starts=sweep_summary.read_starts(folder) if options.tune else None)
     summary = sweep_summary.write(table, folder)
-    print("\n" + sweep_summary.markdown(table) + f"\nsummary      {summary}", flush=True)
+    curves = sweep_summary.plot_trials(table, folder)
+    print("\n" + sweep_summary.markdown(table) + f"\nsummary      {summary}"
+          + (f"\ncurves       {curves}" if curves else ""), flush=True)
     best = sweep_summary.write_best(sweep_summary.results_of(results), folder, name) if options.tune else None
     if best is not None:
         print(f"best         {best.path} (trial {best.trial}, return {best.final_return:.4g})\n"

@@ -3,6 +3,7 @@
 ``summary.md`` / ``summary.csv``: one row per trial (config, status, final return = its last
 evaluation, env-steps/s, wall time, run folder; in a search also where its point came from: the
 preset's settings, a ``start:`` point of the space file, or Optuna, from ``start_points.yml``).
+``curves.png``: every trial's evaluations against env steps, labelled by its point (needs matplotlib).
 ``best.yml``: the best finished trial's resolved hyperparameters (its ``config.yml``) as a
 section that ``train.py -conf`` reads; the same result as ``--hyperparams`` pairs is in the
 file's header and in :attr:`Best.command`.
@@ -151,6 +152,52 @@ def write(table: Sequence[Row], folder: Path) -> Path:
             writer.writerow([r.trial, r.config, r.status, r.timesteps, r.final_return, r.steps_per_s, r.wall_s,
                              r.run_dir, r.origin])
     return folder / "summary.md"
+
+
+def trial_curves(table: Sequence[Row]) -> list[tuple[Row, Any]]:
+    """The trials whose run folder has evaluations, each with its :class:`~sb3_rpmat.report.Run`."""
+    from sb3_rpmat.report import load_run
+
+    out = []
+    for row in table:
+        if row.run_dir and (Path(row.run_dir) / "evaluations.npz").is_file():
+            run = load_run(Path(row.run_dir))
+            if len(run.timesteps):
+                out.append((row, run))
+    return out
+
+
+def plot_trials(table: Sequence[Row], folder: Path) -> Path | None:
+    """``curves.png``: one line per trial (the preset's and the start points' dashed, a trial that
+    ASHA stopped ending in a cross); ``None`` without matplotlib or evaluations."""
+    try:
+        from matplotlib.figure import Figure
+        from matplotlib.ticker import FuncFormatter, MaxNLocator
+    except ImportError:
+        return None
+    from sb3_rpmat.report import steps_label
+
+    curves = trial_curves(table)
+    if not curves:
+        return None
+    fig = Figure(figsize=(7, 4.5))
+    ax = fig.subplots()
+    for row, run in curves:
+        point = " ".join(row.config.split()[4:])  # what the trial sampled, after "algo env seed N"
+        label = f"{row.trial.rsplit('_', 1)[-1]} {row.origin + ': ' if row.origin else ''}{point}".strip()
+        line = ax.plot(run.timesteps, run.values, linestyle="--" if row.origin not in ("", "sampled") else "-",
+                       linewidth=1.2, marker=".", label=label)[0]
+        if row.status == "stopped early":
+            ax.plot(run.timesteps[-1:], run.values[-1:], marker="x", color=line.get_color())
+    ax.set_xlabel("env steps")
+    ax.xaxis.set_major_locator(MaxNLocator(6))
+    ax.xaxis.set_major_formatter(FuncFormatter(steps_label))
+    ax.set_ylabel("evaluation return")
+    ax.set_title(f"{folder.name}: {len(curves)} trials (x: stopped early)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    fig.savefig(folder / "curves.png", dpi=120, bbox_inches="tight")  # the legend sits right of the axes
+    return folder / "curves.png"
 
 
 @dataclass
