@@ -160,6 +160,7 @@ def test_ctrl_c_saves_checkpoint_and_resume_continues(tmp_path):
         evals_after = data["timesteps"].tolist()
     assert evals_after[: len(evals_before)] == [t for t in evals_before if t <= steps]
     assert len(evals_after) > len(evals_before) and np.all(np.diff(evals_after) > 0)
+    assert all(t % 128 == 0 for t in evals_after), evals_after  # on the run's grid, not shifted by the resume
     assert len((run_dir / "0.monitor.csv").read_text().splitlines()) > monitor_before  # appended, not replaced
     assert len((run_dir / "command.txt").read_text().splitlines()) == 2
     assert (run_dir / "order_game.zip").is_file()

@@ -107,7 +107,9 @@ def make_callbacks(
 ) -> tuple[CallbackList, InterruptCallback, EvalCallback | None]:
     """Checkpoints, evaluation and interrupt handling; frequencies are in env steps (divided by ``n_envs``).
 
-    :param resume_at: ``num_timesteps`` of the model being resumed (keeps earlier evaluations)
+    :param resume_at: ``num_timesteps`` of the model being resumed: earlier evaluations are kept, and
+        checkpoints and evaluations stay on the run's own grid (multiples of their frequency), as if
+        it had not stopped
     :param verbose: 1 prints each evaluation
     :param hooks: the interrupt callback and the after-evaluation callback to use (:class:`RunHooks`)
     :return: the list to pass to ``learn``, the interrupt callback, the eval callback (or ``None``)
@@ -129,6 +131,9 @@ def make_callbacks(
         if resume_at is not None:
             _restore_evaluations(eval_callback, run_dir / "evaluations.npz", resume_at)
         callbacks.append(eval_callback)
+    if resume_at is not None:  # SB3 counts its frequencies in calls from the start of learn()
+        for callback in callbacks:
+            callback.n_calls = resume_at // n_envs
     return CallbackList(callbacks), interrupt, eval_callback
 
 
