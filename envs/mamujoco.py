@@ -17,7 +17,7 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from envs.notices import quiet_robotics
+from envs.notices import mujoco_warnings_dropped, quiet_robotics
 
 quiet_robotics()  # without its Adroit notice
 from gymnasium_robotics.envs.multiagent_mujoco.mujoco_multi import MultiAgentMujocoEnv  # noqa: E402
@@ -175,11 +175,12 @@ def make_mamujoco(
     try:
         args = (scenario, agent_conf)
         kwargs = dict(agent_obsk=int(agent_obsk), agent_factorization=factorization, render_mode=render_mode)
-        if fast:
-            slice_obs = scenario in SLICEABLE and not set(mujoco_kwargs) - CAMERA_KEYS
-            env = MaMuJoCoEnv(*args, slice_obs=slice_obs, **kwargs, **mujoco_kwargs)
-        else:
-            env = MultiAgentMujocoEnv(*args, **kwargs, **mujoco_kwargs)
+        with mujoco_warnings_dropped():  # HalfCheetah's XML: settotalmass, once per env
+            if fast:
+                slice_obs = scenario in SLICEABLE and not set(mujoco_kwargs) - CAMERA_KEYS
+                env = MaMuJoCoEnv(*args, slice_obs=slice_obs, **kwargs, **mujoco_kwargs)
+            else:
+                env = MultiAgentMujocoEnv(*args, **kwargs, **mujoco_kwargs)
     except Exception as exc:
         if "UNKNOWN partitioning" in str(exc):
             custom = sorted(c for s, c in CUSTOM_PARTITIONS if s == scenario)

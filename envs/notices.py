@@ -8,6 +8,11 @@ Two imports print a notice on stderr in every run:
 
 :func:`import_quietly` imports a module with stderr captured and drops exactly the notice the
 package itself publishes for the installed version; anything else printed is passed on.
+
+MuJoCo 3.3+ also warns, once per model compiled, that HalfCheetah's XML (Gymnasium's and
+gymnasium-robotics') uses the deprecated ``settotalmass`` compiler attribute: forty lines at the
+start of a 40-env run. :func:`mujoco_warnings_dropped` drops warnings that contain given texts
+while a model is built and passes every other MuJoCo warning on.
 """
 
 from __future__ import annotations
@@ -16,8 +21,11 @@ import contextlib
 import importlib
 import io
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from types import ModuleType
+
+#: MuJoCo warnings about the benchmark's own assets that a user cannot act on
+MUJOCO_ASSET_WARNINGS = ("compiler attribute 'settotalmass' is deprecated",)
 
 
 def import_quietly(name: str, notice: Callable[[ModuleType], str | None]) -> ModuleType:
@@ -66,3 +74,26 @@ def quiet_gym() -> None:
 def quiet_robotics() -> None:
     """Import ``gymnasium_robotics`` without its Adroit notice."""
     import_quietly("gymnasium_robotics", _robotics_notice)
+
+
+@contextlib.contextmanager
+def mujoco_warnings_dropped(texts: tuple[str, ...] = MUJOCO_ASSET_WARNINGS) -> Iterator[None]:
+    """While inside, MuJoCo warnings (``mju_warning``) containing one of ``texts`` are dropped; the
+    others go to the handler that was set before (MuJoCo's own print when there was none: ``WARNING: ...``)."""
+    import mujoco
+
+    previous = mujoco.get_mju_user_warning()
+
+    def handler(message: str) -> None:
+        if any(text in message for text in texts):
+            return
+        if previous is not None:
+            previous(message)
+        else:
+            print(f"WARNING: {message}\n", file=sys.stderr, flush=True)
+
+    mujoco.set_mju_user_warning(handler)
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)

@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 from typing import Any
 
 import gymnasium
@@ -559,3 +560,27 @@ def test_importing_the_package_prints_no_third_party_notice() -> None:
     code = "import sb3_rpmat, stable_baselines3, envs.mamujoco, gymnasium_robotics"
     err = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stderr
     assert "unmaintained" not in err and "AdroitHand" not in err, err
+
+
+def test_mujoco_asset_warning_is_dropped_while_building_and_others_pass() -> None:
+    """HalfCheetah's XML makes MuJoCo warn about ``settotalmass`` once per model; only that is dropped."""
+    import mujoco
+
+    from envs.notices import mujoco_warnings_dropped
+
+    xml = Path(gymnasium.__file__).parent / "envs" / "mujoco" / "assets" / "half_cheetah.xml"
+    seen: list[str] = []
+    mujoco.set_mju_user_warning(seen.append)
+    try:
+        mujoco.MjModel.from_xml_path(str(xml))
+        assert any("settotalmass" in m for m in seen), "MuJoCo no longer warns: the filter can go"
+        seen.clear()
+        with mujoco_warnings_dropped():
+            mujoco.MjModel.from_xml_path(str(xml))
+            mujoco.get_mju_user_warning()("another warning")
+        assert seen == ["another warning"]
+        envs.make_env("halfcheetah6x1").close()
+        assert seen == ["another warning"]  # the registry's build is inside the filter
+        assert mujoco.get_mju_user_warning() is not None  # the handler set before is back
+    finally:
+        mujoco.set_mju_user_warning(None)
