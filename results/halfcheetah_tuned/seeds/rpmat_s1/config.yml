@@ -1,0 +1,39 @@
+algo: rpmat
+env: halfcheetah6x1
+env_kwargs: {}
+seed: 1
+hyperparams:
+  n_timesteps: 1000000
+  n_envs: 20
+  normalize: false
+  normalize_kwargs:
+    norm_reward: false
+  eval_freq: 50000
+  eval_episodes: 5
+  save_freq: 100000
+  learning_rate: 0.00038322168504927853
+  n_steps: 200
+  batch_size: 100
+  n_epochs: 9
+  clip_range: 0.1822237299382261
+  ent_coef: 0.019625245852390137
+  vf_coef: 1.0
+  max_grad_norm: 0.5
+  gamma: 0.99
+  gae_lambda: 0.95
+  normalize_values: true
+  huber_delta: 10.0
+  policy_kwargs:
+    n_embd: 64
+    n_head: 1
+    n_block: 1
+    n_roles: 4
+    role_hidden: 64
+    history_len: 8
+    std_bound: 0.5
+    log_std_init: -1.0
+  rank_coef: 1.0
+  distinct_coef: 0.01
+  consist_coef: 0.01
+  order_ent_coef: 0.0
+  clip_range_vf: 0.05
