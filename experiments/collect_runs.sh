@@ -8,15 +8,15 @@
 set -euo pipefail
 group=$1 logs=$2
 PY=${PY:-.venv/bin/python}
-finished=$("$PY" -c 'import sys; from sb3_rpmat.experiment import is_finished
-print("\n".join(d for d in sys.argv[1:] if is_finished(d)))' "$logs"/*/*/)
-for run in $finished; do
+"$PY" -c 'import sys; from sb3_rpmat.experiment import is_finished
+print("\n".join(d for d in sys.argv[1:] if is_finished(d)))' "$logs"/*/*/ |
+while IFS= read -r run; do
     [ -f "$run/evaluations.npz" ] || continue
     algo=$(basename "$(dirname "$run")")
     seed=$(sed -n 's/^seed: //p' "$run/config.yml")
     out=results/$group/seeds/${algo}_s$seed
     mkdir -p "$out"
     cp "$run/evaluations.npz" "$run/config.yml" "$out/"
-    [ -f "$run/command.txt" ] && cp "$run/command.txt" "$out/"
+    if [ -f "$run/command.txt" ]; then cp "$run/command.txt" "$out/"; fi
 done
 "$PY" evaluate.py --report "results/$group"/seeds/* --out "results/$group"

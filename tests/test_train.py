@@ -208,7 +208,6 @@ def test_resume_refuses_other_settings(tmp_path, capsys):
         assert message in capsys.readouterr().err
 
 
-
 def test_a_resume_to_a_larger_total_rewrites_it_and_the_old_final_zip_no_longer_counts(tmp_path):
     args = ["--eval-freq", "0", "--save-freq", "0", "--no-progress", "--verbose", "0"]
     tiny = [a for a in TINY if a not in ("--eval-freq", "128")]

@@ -24,6 +24,7 @@ from ray.tune import Result, ResultGrid
 
 from sb3_rpmat.experiment.sweep_space import flatten
 from sb3_rpmat.experiment.sweep_trial import STATE_FILE, format_pairs, read_state
+from sb3_rpmat.report import Run, load_run, steps_label
 
 
 @dataclass
@@ -154,10 +155,8 @@ def write(table: Sequence[Row], folder: Path) -> Path:
     return folder / "summary.md"
 
 
-def trial_curves(table: Sequence[Row]) -> list[tuple[Row, Any]]:
+def trial_curves(table: Sequence[Row]) -> list[tuple[Row, Run]]:
     """The trials whose run folder has evaluations, each with its :class:`~sb3_rpmat.report.Run`."""
-    from sb3_rpmat.report import load_run
-
     out = []
     for row in table:
         if row.run_dir and (Path(row.run_dir) / "evaluations.npz").is_file():
@@ -175,8 +174,6 @@ def plot_trials(table: Sequence[Row], folder: Path) -> Path | None:
         from matplotlib.ticker import FuncFormatter, MaxNLocator
     except ImportError:
         return None
-    from sb3_rpmat.report import steps_label
-
     curves = trial_curves(table)
     if not curves:
         return None
