@@ -3,7 +3,7 @@ env: ant8x1
 env_kwargs: {}
 seed: 2
 hyperparams:
-  n_timesteps: 1000000
+  n_timesteps: 2000000
   n_envs: 8
   normalize: true
   eval_freq: 50000
