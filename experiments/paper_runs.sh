@@ -10,12 +10,18 @@ SEEDS=${SEEDS:-"0 1 2"}
 PRESETS=${PRESETS:-"rpmat pmat mat mat_random rpmat_fix rpmat_random mappo"}  # order game
 ALGOS=${ALGOS:-"rpmat mat pmat mappo"}                                           # spread, ant
 
-done_already() {  # done_already DIR SEED ENV: a finished run (final zip) of this seed exists in DIR
-    local run
-    for run in "$1"/"$3"_*/; do
-        [ -f "$run/$3.zip" ] && grep -q "^seed: $2\$" "$run/config.yml" 2>/dev/null && return 0
-    done
-    return 1
+done_already() {  # done_already DIR SEED ENV STEPS: a run of this seed in DIR trained STEPS or more to its end
+    # (experiment.is_finished: its final zip holds config.yml's total, so a stale zip of a run resumed
+    # to a larger total does not count; nor does a shorter run than the one asked for)
+    "$PY" -c 'import sys
+from pathlib import Path
+from sb3_rpmat.experiment import is_finished, read_config
+folder, seed, env, steps = sys.argv[1:]
+def done(run):
+    config = read_config(run)
+    total = float((config.get("hyperparams") or {}).get("n_timesteps", 0))
+    return config.get("seed") == int(seed) and total >= float(steps) and is_finished(run)
+sys.exit(0 if any(done(run) for run in Path(folder).glob(env + "_*") if (run / "config.yml").is_file()) else 1)' "$@"
 }
 
 order() {  # order game, k=4, T=4, both reveal modes (or REVEALS); n=2 (40k env steps) or N_AGENTS=4 (ORDER_STEPS)
@@ -24,7 +30,7 @@ order() {  # order game, k=4, T=4, both reveal modes (or REVEALS); n=2 (40k env 
         group=order_$reveal$([ "$n" = 2 ] || echo "_n$n")
         for seed in $SEEDS; do
             for algo in $PRESETS; do
-                done_already "$LOGS/$group/$algo" "$seed" order_game && continue
+                done_already "$LOGS/$group/$algo" "$seed" order_game "$steps" && continue
                 "$PY" train.py --algo "$algo" --env order_game -n "$steps" --seed "$seed" --no-progress \
                     -f "$LOGS/$group" --eval-freq 5000 --eval-episodes 32 --save-freq 0 \
                     --env-kwargs n_agents:"$n" n_symbols:4 episode_length:4 reveal:"$reveal" > /dev/null
@@ -36,7 +42,7 @@ order() {  # order game, k=4, T=4, both reveal modes (or REVEALS); n=2 (40k env 
 four_algos() {  # four_algos ENV GROUP STEPS EVAL_FREQ EVAL_EPISODES [SAVE_FREQ]: ALGOS per seed
     for seed in $SEEDS; do
         for algo in $ALGOS; do
-            done_already "$LOGS/$2/$algo" "$seed" "$1" && continue
+            done_already "$LOGS/$2/$algo" "$seed" "$1" "$3" && continue
             "$PY" train.py --algo "$algo" --env "$1" -n "$3" --seed "$seed" --no-progress \
                 -f "$LOGS/$2" --eval-freq "$4" --eval-episodes "$5" --save-freq "${6:-0}" > /dev/null
         done
@@ -78,7 +84,7 @@ memory() {  # role memory, window vs recurrent (issue 13): reveal="first", 3 see
         group=memory/$1
         for seed in $SEEDS; do
             for algo in rpmat_window rpmat; do
-                done_already "$LOGS/$group/$algo" "$seed" order_game && continue
+                done_already "$LOGS/$group/$algo" "$seed" order_game "$5" && continue
                 "$PY" train.py --algo "$algo" --env order_game -n "$5" --seed "$seed" --no-progress \
                     -f "$LOGS/$group" --eval-freq 5000 --eval-episodes 32 --save-freq 0 \
                     --env-kwargs n_agents:"$2" n_symbols:"$3" episode_length:"$4" reveal:first > /dev/null
