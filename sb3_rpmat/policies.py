@@ -93,6 +93,11 @@ class RPMATPolicy(ActorCriticPolicy):
         :mod:`sb3_rpmat.role_memory`)
     :param gumbel_tau: Gumbel-Softmax temperature (Eq 5)
     :param score_scale: Plackett-Luce logits are ``score_scale * S``; 1 is the paper's Eq 10-11
+    :param encoder_rank_grad: ``True``: the scores see the encoder's ``o_hat`` as it is, so the rank
+        loss (Eq 13) also trains the shared encoder, the value head's and the decoder's input;
+        ``False``: they see ``o_hat`` detached, so the rank loss trains only what makes the scores
+        (RGCA or PMAT's scorer, and the role encoder), as Eq 13's ratio is written, over "the
+        parameters of RGCA". The numbers acting and training compute are the same either way.
     :param decode: accepted for old checkpoints (``"cache"`` or ``"recompute"``); both decode with the
         key/value cache, whose numbers equal MAT's full-prefix recompute (``benchmarks/recompute.py``)
     :param log_std_init: initial log-std of Gaussian actions
@@ -123,6 +128,7 @@ class RPMATPolicy(ActorCriticPolicy):
         role_memory: str = "window",
         gumbel_tau: float = 1.0,
         score_scale: float = 1.0,
+        encoder_rank_grad: bool = True,
         decode: str = "cache",
         log_std_init: float = -1.0,
         std_bound: float | None = None,
@@ -155,6 +161,7 @@ class RPMATPolicy(ActorCriticPolicy):
         self.n_roles, self.role_hidden, self.history_len = n_roles, role_hidden, history_len
         self.role_memory = role_memory
         self.gumbel_tau, self.score_scale, self.decode = gumbel_tau, score_scale, decode
+        self.encoder_rank_grad = bool(encoder_rank_grad)
         super().__init__(
             observation_space,
             action_space,
@@ -217,7 +224,8 @@ class RPMATPolicy(ActorCriticPolicy):
             n_embd=self.n_embd, n_head=self.n_head, n_block=self.n_block, order=self.order_mode,
             roles=self.role_mode, n_roles=self.n_roles, role_hidden=self.role_hidden,
             history_len=self.history_len, role_memory=self.role_memory, gumbel_tau=self.gumbel_tau,
-            score_scale=self.score_scale, decode=self.decode, init=self.init, std_bound=self.std_bound,
+            score_scale=self.score_scale, encoder_rank_grad=self.encoder_rank_grad, decode=self.decode,
+            init=self.init, std_bound=self.std_bound,
         )
         return data
 
@@ -285,7 +293,9 @@ class RPMATPolicy(ActorCriticPolicy):
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor | None, RoleOutput | None, th.Tensor | None, th.Tensor | None]:
         o_hat, values = self.encoder(obs["obs"])  # (batch, n, n_embd), (batch, n)
         g, role, role_noise = self._role_vectors(obs, memory, role_noise, sample)
-        scores = self.scorer(g, o_hat) if self.scorer is not None else None
+        if self.scorer is None:
+            return o_hat, values, g, role, role_noise, None
+        scores = self.scorer(g, o_hat if self.encoder_rank_grad else o_hat.detach())
         return o_hat, values, g, role, role_noise, scores
 
     @th.no_grad()

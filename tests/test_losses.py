@@ -250,6 +250,34 @@ def test_rank_loss_step_moves_the_stored_orders_probability_with_the_advantage(p
     assert sign * float(_rank_step(model, batch).mean()) > 0
 
 
+@pytest.mark.parametrize("preset", ["rpmat", "pmat"])
+def test_encoder_rank_grad_decides_whether_the_rank_loss_trains_the_encoder(preset):
+    """``encoder_rank_grad=False``: L_Rank's gradient reaches the scorer (and the role encoder)
+    but not the shared encoder; ``True``: the encoder too. The loss itself is the same number."""
+    grads, losses = {}, {}
+    for flag in (True, False):
+        model = _model(preset, policy_kwargs=dict(score_scale=3.0, encoder_rank_grad=flag))
+        buf = collect_rollout(model)
+        batch = next(buf.get(buf.buffer_size * buf.n_envs))
+        batch = batch._replace(agent_advantages=th.randn_like(batch.agent_advantages))
+        model.policy.zero_grad()
+        loss = model.compute_losses(batch, 0.2, None, 0.2)["rank_loss"]
+        loss.backward()
+        losses[flag] = loss.item()
+
+        def norm(module):
+            return sum(float(p.grad.abs().sum()) for p in module.parameters() if p.grad is not None)
+
+        grads[flag] = {"encoder": norm(model.policy.encoder), "scorer": norm(model.policy.scorer)}
+        if preset == "rpmat":
+            grads[flag]["roles"] = norm(model.policy.role_encoder)
+    assert losses[True] == pytest.approx(losses[False], rel=1e-6)
+    assert grads[True]["encoder"] > 0 and grads[False]["encoder"] == 0.0
+    for part in grads[False]:
+        if part != "encoder":
+            assert grads[False][part] > 0 and grads[False][part] == pytest.approx(grads[True][part], rel=1e-5)
+
+
 # ------------------------------------------------------------------------------------- Eq 5
 @pytest.mark.parametrize("tau", [0.5, 1.0, 2.0])
 def test_gumbel_softmax_role_sampling_frequencies(tau):
