@@ -17,10 +17,12 @@ done_already() {  # done_already DIR SEED ENV STEPS: a run of this seed in DIR t
 from pathlib import Path
 from sb3_rpmat.experiment import is_finished, read_config
 folder, seed, env, steps = sys.argv[1:]
-def done(run):
+def done(run):  # is_finished first: it reads config.yml safely, and most folders stop there
+    if not is_finished(run):
+        return False
     config = read_config(run)
     total = float((config.get("hyperparams") or {}).get("n_timesteps", 0))
-    return config.get("seed") == int(seed) and total >= float(steps) and is_finished(run)
+    return config.get("seed") == int(seed) and total >= float(steps)
 sys.exit(0 if any(done(run) for run in Path(folder).glob(env + "_*") if (run / "config.yml").is_file()) else 1)' "$@"
 }
 

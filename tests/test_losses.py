@@ -250,6 +250,11 @@ def test_rank_loss_step_moves_the_stored_orders_probability_with_the_advantage(p
     assert sign * float(_rank_step(model, batch).mean()) > 0
 
 
+def _grad_size(module: nn.Module) -> float:
+    """Sum of the absolute gradients of a module's parameters (0 where none arrived)."""
+    return sum(float(p.grad.abs().sum()) for p in module.parameters() if p.grad is not None)
+
+
 @pytest.mark.parametrize("preset", ["rpmat", "pmat"])
 def test_encoder_rank_grad_decides_whether_the_rank_loss_trains_the_encoder(preset):
     """``encoder_rank_grad=False``: L_Rank's gradient reaches the scorer (and the role encoder)
@@ -264,13 +269,9 @@ def test_encoder_rank_grad_decides_whether_the_rank_loss_trains_the_encoder(pres
         loss = model.compute_losses(batch, 0.2, None, 0.2)["rank_loss"]
         loss.backward()
         losses[flag] = loss.item()
-
-        def norm(module):
-            return sum(float(p.grad.abs().sum()) for p in module.parameters() if p.grad is not None)
-
-        grads[flag] = {"encoder": norm(model.policy.encoder), "scorer": norm(model.policy.scorer)}
+        grads[flag] = {"encoder": _grad_size(model.policy.encoder), "scorer": _grad_size(model.policy.scorer)}
         if preset == "rpmat":
-            grads[flag]["roles"] = norm(model.policy.role_encoder)
+            grads[flag]["roles"] = _grad_size(model.policy.role_encoder)
     assert losses[True] == pytest.approx(losses[False], rel=1e-6)
     assert grads[True]["encoder"] > 0 and grads[False]["encoder"] == 0.0
     for part in grads[False]:
