@@ -2,8 +2,8 @@
 # The runs that compare settings of RPMAT's order and role mechanism, and the SMAX runs, behind
 # docs/results.md ("The order and the roles", "SMAX 2s3z"). Run folders land in
 # ${LOGS:-logs/mechanism}/<group>/<setting>/<algo>/<env>_<k>/.
-# Usage: bash experiments/mechanism_runs.sh [order_n4|order_n2|order_n2_baselines|smax|smax_scale5|smax_controls|collect]
-#   order_n4, order_n2, order_n2_baselines, smax, smax_scale5, smax_controls: run that group's runs,
+# Usage: bash experiments/mechanism_runs.sh [order_n4|order_n2|order_n2_baselines|smax|smax_scale5|smax_controls|smax_hetero|collect]
+#   order_n4, order_n2, order_n2_baselines, smax, smax_scale5, smax_controls, smax_hetero: run that group's runs,
 #   ${JOBS:-2} at a time (one torch thread each).
 #   collect (ONLY="group ..." for some groups): copy the finished runs (evaluations.npz, config.yml,
 #   command.txt, the order and role diagnostics as liveness.csv; no zips) into
@@ -97,9 +97,20 @@ smax_controls() {  # MAT with a random order every step, and rpmat whose rank lo
     done | queue
 }
 
+smax_hetero() {  # SMAX 3s5z_vs_3s6z (8 against 9, two unit types: the paper's SMAC map) at 1M, the presets'
+    # own settings; one seed of every algorithm before the next seed
+    local map=${MAP:-smax_3s5z_vs_3s6z} steps=${STEPS:-1000000} group
+    group=${map}_$((steps / 1000))k
+    for seed in $SEEDS; do
+        for algo in rpmat mat pmat mappo; do
+            echo "run $group default $algo $seed $steps --env $map --eval-freq 25000 --eval-episodes 32"
+        done
+    done | queue
+}
+
 collect() {
     local group run setting algo seed out labels metric label dir reference
-    for group in ${ONLY:-order_first_n4_150k order_first_n2_40k smax_2s3z}; do
+    for group in ${ONLY:-order_first_n4_150k order_first_n2_40k smax_2s3z smax_3s5z_vs_3s6z_1000k}; do
         [ -d "$LOGS/$group" ] || continue
         labels=()
         for run in "$LOGS/$group"/*/*/*/; do
