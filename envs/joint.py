@@ -432,26 +432,45 @@ class JointEnv(gymnasium.Env):
         return out
 
 
+def _row_groups(obs_dims: tuple[int, ...]) -> tuple[tuple[int, slice | np.ndarray], ...]:
+    """The agents grouped by local size (sizes > 1): ``(size, rows)``, ``rows`` a slice where they are adjacent."""
+    dims = np.asarray(obs_dims)
+    groups: list[tuple[int, slice | np.ndarray]] = []
+    for d in np.unique(dims[dims > 1]).tolist():
+        rows = np.flatnonzero(dims == d)
+        adjacent = rows[-1] - rows[0] + 1 == len(rows)
+        groups.append((d, slice(int(rows[0]), int(rows[-1]) + 1) if adjacent else rows))
+    return tuple(groups)
+
+
+_ROW_GROUPS: dict[tuple[int, ...], tuple[tuple[int, slice | np.ndarray], ...]] = {}
+
+
 def standardize_rows(obs: np.ndarray, obs_dims: Sequence[int], alive: np.ndarray) -> np.ndarray:
     """Z-score each live agent's real local entries by their own mean and standard deviation.
 
     Agents with the same local size are computed together, with the float32 ufuncs that
     ``ndarray.mean`` and ``ndarray.std`` run, in their order, so the numbers are those of the
     per-agent formula ``(x - x.mean()) / max(x.std(), 1e-8)`` on ``x = obs[i, :obs_dims[i]]``.
+    The grouping is worked out once per ``obs_dims`` (a basic slice where the group's agents are
+    adjacent, as in every MaMuJoCo task), so a step pays only the arithmetic.
 
     :param obs: ``(..., n_agents, obs_dim)`` joint observations (any leading batch dimensions)
     :param obs_dims: each agent's local size (entries past it, padding and one-hot id, are kept)
     :param alive: ``(..., n_agents)`` bool: rows of agents that left are kept as they are
     :return: a new array of ``obs``'s shape and dtype
     """
+    key = tuple(obs_dims)
+    groups = _ROW_GROUPS.get(key)
+    if groups is None:
+        groups = _ROW_GROUPS.setdefault(key, _row_groups(key))
     out = obs.copy()
-    dims = np.asarray(obs_dims)
-    for d in np.unique(dims[dims > 1]).tolist():
-        rows = np.flatnonzero(dims == d)
+    for d, rows in groups:
         x = obs[..., rows, :d]  # (..., k, d)
         # the ufuncs of ndarray.mean and ndarray.std, in their order (same float32 results, less overhead)
         centred = x - np.add.reduce(x, axis=-1, keepdims=True) / d
         std = np.sqrt(np.add.reduce(centred * centred, axis=-1, keepdims=True) / d)
         z = centred / np.maximum(std, np.float32(1e-8))
-        out[..., rows, :d] = np.where(alive[..., rows, None], z, x)
+        live = alive[..., rows]
+        out[..., rows, :d] = z if live.all() else np.where(live[..., None], z, x)
     return out

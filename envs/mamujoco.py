@@ -54,6 +54,10 @@ class MaMuJoCoEnv(MultiAgentMujocoEnv):
     env options, checked against upstream by the tests. :func:`make_mamujoco` enables it there
     only.
 
+    The agents' actions go to the single-agent action through one precomputed index array
+    (upstream assigns them one entry at a time, checking each): the same float64 action, built
+    only when every action entry belongs to exactly one agent, as upstream asserts.
+
     :param slice_obs: cut the agents' observations out of the single-agent observation
     """
 
@@ -65,6 +69,21 @@ class MaMuJoCoEnv(MultiAgentMujocoEnv):
         self._obs_index: dict[str, np.ndarray] | None = None
         if mapping is not None:
             self._obs_index = {a: np.asarray(mapping[a], dtype=np.intp) for a in self.possible_agents}
+        self._act_dest: np.ndarray | None = None
+        if self.agent_obsk is not None:
+            dest = np.array([int(part.act_ids) for partition in self.agent_action_partitions for part in partition],
+                            dtype=np.intp)
+            size = self.single_agent_env.action_space.shape[0]  # type: ignore[index]
+            if np.array_equal(np.sort(dest), np.arange(size)):
+                self._act_dest = dest
+
+    def map_local_actions_to_global_action(self, actions: dict[str, np.ndarray]) -> np.ndarray:
+        """The single-agent action: each agent's action entries at their place in it (float64)."""
+        if self._act_dest is None:
+            return super().map_local_actions_to_global_action(actions)
+        out = np.empty(len(self._act_dest))
+        out[self._act_dest] = np.concatenate([np.reshape(actions[a], -1) for a in self.possible_agents])
+        return out
 
     def _get_obs(self) -> dict[str, np.ndarray]:
         full = self._keep.last_obs

@@ -304,6 +304,9 @@ def test_fast_mamujoco_matches_upstream(name: str, kwargs: dict) -> None:
             np.testing.assert_array_equal(o_fast[a], o_slow[a], err_msg=f"{a} step {t}")
         np.testing.assert_array_equal(fast.state(), slow.state())
         acts = {a: rng.uniform(-1, 1, slow.action_space(a).shape).astype(np.float32) for a in slow.agents}
+        global_fast = fast.map_local_actions_to_global_action(acts)  # one index array against upstream's loop
+        np.testing.assert_array_equal(global_fast, slow.map_local_actions_to_global_action(acts))
+        assert global_fast.dtype == np.float64 and fast._act_dest is not None
         o_fast, r_fast, *_ = fast.step(acts)
         o_slow, r_slow, *_ = slow.step(acts)
         assert r_fast == r_slow
@@ -507,9 +510,14 @@ def test_mamujoco_observations_are_standardized_per_agent_as_mat_does() -> None:
         envs.register_env("_bad_joint", "envs.order_game:make_order_game", joint={"standardise": True})
 
 
-def test_standardize_rows_equals_the_per_agent_formula() -> None:
+@pytest.mark.parametrize("dims,dead", [
+    ([29, 32, 29, 32, 1, 29, 32, 7], 0.25),  # mixed local sizes, groups not adjacent (Ant's hips 29, ankles 32)
+    ([27] * 8, 0.25),  # one adjacent group (a slice), some agents gone
+    ([27] * 8, 0.0),  # every agent in: the group is z-scored without the mask
+])
+def test_standardize_rows_equals_the_per_agent_formula(dims: list[int], dead: float) -> None:
     """The vectorised z-scoring gives the per-agent loop's float32 numbers exactly, batched or not,
-    on mixed local sizes (Ant's hips 29 and ankles 32), leaving dead rows, padding and ids alone."""
+    leaving dead rows, padding and ids alone."""
     from envs.joint import standardize_rows
 
     def per_agent(obs: np.ndarray, dims: list[int], alive: np.ndarray) -> np.ndarray:
@@ -521,10 +529,9 @@ def test_standardize_rows_equals_the_per_agent_formula() -> None:
         return obs
 
     rng = np.random.default_rng(0)
-    dims = [29, 32, 29, 32, 1, 29, 32, 7]
     batch = (rng.normal(size=(16, 8, 40)) * rng.uniform(0.01, 30.0, size=(16, 8, 1))).astype(np.float32)
     batch[3, 2, :29] = 1.5  # a constant row: std 0, divided by 1e-8
-    alive = rng.random((16, 8)) > 0.25
+    alive = rng.random((16, 8)) >= dead
     out = standardize_rows(batch, dims, alive)
     for b in range(16):
         expected = per_agent(batch[b], dims, alive[b])
