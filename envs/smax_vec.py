@@ -11,7 +11,8 @@ builds), without N device calls and N host copies per step:
   the ended episode's last observation, the rewards; one bool row: who acted, done, terminated,
   won, finite), brought over by one ``jax.device_get``; the observation dicts are views of that
   buffer (copied once on the CPU, where JAX hands back read-only memory). The reset runs only
-  on steps where some battle ended;
+  on steps where some battle ended, and only for those battles (up to :data:`RESET_SLOTS`, or
+  ``n_envs // 8`` where that is more; beyond that, for every battle);
 - it runs where JAX runs (``JAX_PLATFORMS``; :mod:`envs.smax` defaults it to ``cpu``).
 
 Per env ``i`` the infos hold the keys of the per-env stack: ``won`` and ``is_success`` (1.0 once
@@ -38,6 +39,9 @@ from envs.joint import JointEnv, standardize_rows
 from envs.smax import SMAXParallelEnv, _import_jax, _SMAXCore
 
 OBS_KEYS = ("obs", "state", "alive", "action_mask")
+#: battles a step resets on its own (more when n_envs // 8 is more); a step where more end together resets
+#: them all in one batch and keeps the ended ones' (the same numbers, at the cost of every battle's reset)
+RESET_SLOTS = 4
 
 
 def obs_layout(n_agents: int, obs_dim: int, state_dim: int, n_actions: int) -> list[tuple[str, tuple[int, ...]]]:
@@ -116,24 +120,42 @@ def _batched(core: _SMAXCore) -> tuple[Any, Any]:
     reset_all = jax.vmap(reset_one, in_axes=(0, None))
     step_all = jax.vmap(step_one, in_axes=(0, 0, 0, None, None, None))
 
+    tree_map = jax.tree_util.tree_map
+
     def step(keys: Any, states: Any, actions: Any, max_steps: Any, noops: Any, dead_mask: Any) -> tuple:
         keys, states, last, reward, flags = step_all(keys, states, actions, max_steps, noops, dead_mask)
         done = flags[:, n]  # (n_envs,)
+        n_envs = done.shape[0]
+        slots = min(n_envs, max(RESET_SLOTS, n_envs // 8))  # battles that end together on most steps
 
-        def restart(carry: tuple) -> tuple:  # the battles that ended start again (their keys split once more)
+        def carry_on(carry: tuple) -> tuple:
+            return (*carry, last, jnp.ones_like(done))
+
+        def restart_few(carry: tuple) -> tuple:  # at most `slots` battles ended: reset only those
+            keys, states = carry
+            ended = jnp.nonzero(done, size=slots, fill_value=0)[0]  # (slots,) the ended battles, in order
+            new_keys, new_states, first, finite = reset_all(keys[ended], dead_mask)
+            slot = jnp.clip(jnp.cumsum(done) - 1, 0, slots - 1)  # (n_envs,) each ended battle's slot
+
+            def put(a: Any, b: Any) -> Any:  # a (n_envs, ...), b (slots, ...): gathers, no scatter
+                return jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), b[slot], a)
+
+            return (put(keys, new_keys), tree_map(put, states, new_states), put(last, first),
+                    put(jnp.ones_like(done), finite))
+
+        def restart_all(carry: tuple) -> tuple:  # more ended at once: reset every battle, keep the ended ones'
             keys, states = carry
             new_keys, new_states, first, finite = reset_all(keys, dead_mask)
 
             def pick(a: Any, b: Any) -> Any:
                 return jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b)
 
-            tree_map = jax.tree_util.tree_map
-            return tree_map(pick, new_keys, keys), tree_map(pick, new_states, states), pick(first, last), finite
+            return (tree_map(pick, new_keys, keys), tree_map(pick, new_states, states), pick(first, last),
+                    pick(finite, jnp.ones_like(done)))
 
-        def carry_on(carry: tuple) -> tuple:
-            return (*carry, last, jnp.ones_like(done))
-
-        keys, states, first, finite = jax.lax.cond(done.any(), restart, carry_on, (keys, states))
+        count = done.sum()
+        branch = (count > 0).astype(jnp.int32) + (count > slots).astype(jnp.int32)
+        keys, states, first, finite = jax.lax.switch(branch, (carry_on, restart_few, restart_all), (keys, states))
         flags = flags.at[:, n + 3].set(flags[:, n + 3] & finite)
         return keys, states, jnp.concatenate([first, last, reward], axis=1), flags
 
