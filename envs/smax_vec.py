@@ -11,16 +11,20 @@ builds), without N device calls and N host copies per step:
   the ended episode's last observation, the rewards; one bool row: who acted, done, terminated,
   won, finite), brought over by one ``jax.device_get``; the observation dicts are views of that
   buffer (copied once on the CPU, where JAX hands back read-only memory). The reset runs only
-  on steps where some battle ended, and only for those battles (up to :data:`RESET_SLOTS`, or
-  ``n_envs // 8`` where that is more; beyond that, for every battle);
+  on steps where some battle ended;
 - it runs where JAX runs (``JAX_PLATFORMS``; :mod:`envs.smax` defaults it to ``cpu``).
 
 Per env ``i`` the infos hold the keys of the per-env stack: ``won`` and ``is_success`` (1.0 once
 the battle is won), ``agent_rewards`` ``(n_agents,)``, ``TimeLimit.truncated`` (True only when the
 step limit ended the episode), and at an episode's end ``episode`` (``r`` return, ``l`` length,
 ``t`` seconds since construction, as SB3's ``Monitor``) and ``terminal_observation``. With the
-same seeds and actions it reproduces the per-env adapter exactly: each battle keeps its own PRNG
-key, split as :class:`~envs.smax.SMAXParallelEnv` splits it, including at the automatic reset.
+same seeds and actions it follows the per-env adapter: each battle keeps its own PRNG key, split
+as :class:`~envs.smax.SMAXParallelEnv` splits it, including at the automatic reset. The numbers
+are the adapter's bit for bit at the tests' sizes (3-4 battles of 3m and 2s3z); with more battles
+or a larger map XLA compiles the batched float arithmetic differently, so entries can differ in
+their last bits (measured after one step: up to 4e-6 on 2s3z's state entries, which reach about
+25, with 32 battles; 1e-8 on 3s5z_vs_3s6z's observations with 4), and long trajectories then
+drift apart as another seed's would. The same code, seed and ``n_envs`` repeat a run exactly.
 """
 
 from __future__ import annotations
@@ -39,9 +43,6 @@ from envs.joint import JointEnv, standardize_rows
 from envs.smax import SMAXParallelEnv, _import_jax, _SMAXCore
 
 OBS_KEYS = ("obs", "state", "alive", "action_mask")
-#: battles a step resets on its own (more when n_envs // 8 is more); a step where more end together resets
-#: them all in one batch and keeps the ended ones' (the same numbers, at the cost of every battle's reset)
-RESET_SLOTS = 4
 
 
 def obs_layout(n_agents: int, obs_dim: int, state_dim: int, n_actions: int) -> list[tuple[str, tuple[int, ...]]]:
@@ -120,42 +121,24 @@ def _batched(core: _SMAXCore) -> tuple[Any, Any]:
     reset_all = jax.vmap(reset_one, in_axes=(0, None))
     step_all = jax.vmap(step_one, in_axes=(0, 0, 0, None, None, None))
 
-    tree_map = jax.tree_util.tree_map
-
     def step(keys: Any, states: Any, actions: Any, max_steps: Any, noops: Any, dead_mask: Any) -> tuple:
         keys, states, last, reward, flags = step_all(keys, states, actions, max_steps, noops, dead_mask)
         done = flags[:, n]  # (n_envs,)
-        n_envs = done.shape[0]
-        slots = min(n_envs, max(RESET_SLOTS, n_envs // 8))  # battles that end together on most steps
 
-        def carry_on(carry: tuple) -> tuple:
-            return (*carry, last, jnp.ones_like(done))
-
-        def restart_few(carry: tuple) -> tuple:  # at most `slots` battles ended: reset only those
-            keys, states = carry
-            ended = jnp.nonzero(done, size=slots, fill_value=0)[0]  # (slots,) the ended battles, in order
-            new_keys, new_states, first, finite = reset_all(keys[ended], dead_mask)
-            slot = jnp.clip(jnp.cumsum(done) - 1, 0, slots - 1)  # (n_envs,) each ended battle's slot
-
-            def put(a: Any, b: Any) -> Any:  # a (n_envs, ...), b (slots, ...): gathers, no scatter
-                return jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), b[slot], a)
-
-            return (put(keys, new_keys), tree_map(put, states, new_states), put(last, first),
-                    put(jnp.ones_like(done), finite))
-
-        def restart_all(carry: tuple) -> tuple:  # more ended at once: reset every battle, keep the ended ones'
+        def restart(carry: tuple) -> tuple:  # the battles that ended start again (their keys split once more)
             keys, states = carry
             new_keys, new_states, first, finite = reset_all(keys, dead_mask)
 
             def pick(a: Any, b: Any) -> Any:
                 return jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b)
 
-            return (tree_map(pick, new_keys, keys), tree_map(pick, new_states, states), pick(first, last),
-                    pick(finite, jnp.ones_like(done)))
+            tree_map = jax.tree_util.tree_map
+            return tree_map(pick, new_keys, keys), tree_map(pick, new_states, states), pick(first, last), finite
 
-        count = done.sum()
-        branch = (count > 0).astype(jnp.int32) + (count > slots).astype(jnp.int32)
-        keys, states, first, finite = jax.lax.switch(branch, (carry_on, restart_few, restart_all), (keys, states))
+        def carry_on(carry: tuple) -> tuple:
+            return (*carry, last, jnp.ones_like(done))
+
+        keys, states, first, finite = jax.lax.cond(done.any(), restart, carry_on, (keys, states))
         flags = flags.at[:, n + 3].set(flags[:, n + 3] & finite)
         return keys, states, jnp.concatenate([first, last, reward], axis=1), flags
 

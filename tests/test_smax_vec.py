@@ -69,12 +69,9 @@ def test_same_numbers_as_the_per_env_adapter(rollouts, case):
     """Same keys and actions: identical observations (ids, state, alive, masks), rewards, dones and
     infos (won, is_success, agent_rewards, TimeLimit.truncated, episode r/l, terminal_observation)
     over several episode ends, with agents dying mid-episode."""
-    _assert_same_rollout(*rollouts[case], case)
-
-
-def _assert_same_rollout(vec: dict, ref: dict, case: int, n_envs: int = N_ENVS) -> None:
+    vec, ref = rollouts[case]
     _assert_obs_equal(vec["reset"], ref["reset"], "reset")
-    assert vec["reset_infos"] == ref["reset_infos"] == [{"won": 0.0}] * n_envs
+    assert vec["reset_infos"] == ref["reset_infos"] == [{"won": 0.0}] * N_ENVS
     truncations = deaths = 0
     for t, (step_v, step_r) in enumerate(zip(vec["steps"], ref["steps"])):
         _, obs_v, rew_v, done_v, infos_v = step_v
@@ -93,29 +90,9 @@ def _assert_same_rollout(vec: dict, ref: dict, case: int, n_envs: int = N_ENVS) 
                 truncations += iv["TimeLimit.truncated"]
         deaths += int(((obs_v["alive"] == 0) & ~done_v[:, None]).sum())
     ends = sum(int(s[3].sum()) for s in vec["steps"])
-    assert ends >= 2 * n_envs and deaths > 0
+    assert ends >= 2 * N_ENVS and deaths > 0
     if CASES[case][1].get("max_steps"):
         assert truncations > 0
-
-
-def test_both_reset_paths_give_the_same_numbers(monkeypatch):
-    """A step resets only the battles that ended, in up to RESET_SLOTS slots, and all of them in one batch when
-    more end together: with one slot and four 3m battles both paths run, and the numbers stay the per-env
-    adapter's."""
-    import envs.smax_vec as smax_vec
-
-    n_envs, case = 4, 0
-    name, kwargs = CASES[case]
-    monkeypatch.setattr(smax_vec, "RESET_SLOTS", 1)
-    smax_vec._batched.cache_clear()
-    try:
-        vec = _rollout(make_env(name, kwargs, n_envs, seed=SEED, vec_env="jax"), STEPS, case)
-    finally:
-        smax_vec._batched.cache_clear()  # the other tests compile with the module's own slots
-    ends = [int(s[3].sum()) for s in vec["steps"]]
-    assert 1 in ends and max(ends) >= 2, ends  # one slot used, and more ended than slots
-    ref = _rollout(make_env(name, kwargs, n_envs, seed=SEED, vec_env="dummy"), STEPS, case)
-    _assert_same_rollout(vec, ref, case, n_envs)
 
 
 @pytest.mark.parametrize("case", range(len(CASES)), ids=[f"{n}{k or ''}" for n, k in CASES])
