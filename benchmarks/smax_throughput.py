@@ -8,7 +8,11 @@ use one thread):
    under ``DummyVecEnv`` and under ``sb3_rpmat.BatchedSubprocVecEnv`` (one worker per allowed core,
    so one here). The three take turns in rounds (rotating order) and the rate is the median over
    rounds, so load from other processes hits them alike; only ``step()`` is timed;
-2. ``RPMAT.learn`` for ``--learn-rollouts`` rollouts of MAT's SMAC layout (32 envs x 100 steps,
+2. where a vec env step goes, for each map at ``--breakdown-envs`` envs (MAT's 32 by default):
+   jaxmarl's own ``step_env`` and ``reset``, jitted and vmapped over the envs with nothing around
+   them, against one whole ``SMAXVecEnv.step`` (the simulation, the resets of finished battles,
+   the joint observation, the host copy and the infos), process CPU time, interleaved rounds;
+3. ``RPMAT.learn`` for ``--learn-rollouts`` rollouts of MAT's SMAC layout (32 envs x 100 steps,
    the ``rpmat`` preset's smax section) on ``--learn-env``, with the adapter and with the vec env:
    env-steps/s of the whole ``learn`` (rollouts and updates) and the env's share of a rollout step
    (time in the env's ``step`` over the rollout's time).
@@ -74,6 +78,50 @@ def stepping(env: str, n_envs: int, rounds: int, env_steps_per_round: int) -> di
     for venv in venvs.values():
         venv.close()
     return {name: float(np.median(r)) for name, r in rates.items()}
+
+
+def breakdown(env: str, n_envs: int, rounds: int, calls: int = 50) -> dict[str, float]:
+    """Median ms per call (process CPU time): jaxmarl's vmapped ``step_env`` and ``reset``, a whole vec env step."""
+    import jax
+
+    from envs.smax_vec import SMAXVecEnv
+
+    venv = SMAXVecEnv(env, n_envs)
+    core = venv.proto.par_env._core.env
+    agents = list(core.agents)
+    keys = jax.random.split(jax.random.PRNGKey(0), n_envs)
+    _, states = jax.vmap(core.reset)(keys)
+    rng = np.random.default_rng(0)
+    venv.seed(0)
+    obs = venv.reset()
+    actions = jax.numpy.asarray(random_valid(obs["action_mask"], rng), dtype=jax.numpy.int32)
+
+    def one(key: Any, state: Any, act: Any) -> Any:
+        return core.step_env(key, state, {a: act[i] for i, a in enumerate(agents)})
+
+    step_env, reset = jax.jit(jax.vmap(one)), jax.jit(jax.vmap(core.reset))
+    state_box = [obs]
+
+    def vec_step() -> None:
+        state_box[0] = venv.step(random_valid(state_box[0]["action_mask"], rng))[0]
+
+    parts = {
+        "jaxmarl step_env": lambda: jax.block_until_ready(step_env(keys, states, actions)),
+        "jaxmarl reset": lambda: jax.block_until_ready(reset(keys)),
+        "SMAXVecEnv.step": vec_step,
+    }
+    for fn in parts.values():  # compile, untimed
+        fn()
+    times: dict[str, list[float]] = {k: [] for k in parts}
+    names = list(parts)
+    for r in range(rounds):
+        for name in names[r % len(names):] + names[: r % len(names)]:
+            t0 = time.process_time()
+            for _ in range(calls):
+                parts[name]()
+            times[name].append((time.process_time() - t0) / calls * 1e3)
+    venv.close()
+    return {name: float(np.median(t)) for name, t in times.items()}
 
 
 class EnvTimer(VecEnvWrapper):
@@ -148,7 +196,8 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
                            "learn": {}}
     print(f"SMAX env-steps/s, random valid actions, one core (commit {commit}, load {os.getloadavg()[0]:.1f})")
     head = f"{'env':<20}{'n_envs':>7}" + "".join(f"{n:>17}" for n in VARIANTS) + f"{'vec/dummy':>11}{'vec/batched':>12}"
-    print(head)
+    if args.n_envs:
+        print(head)
     for env in args.envs:
         for n in args.n_envs:
             rates = stepping(env, n, args.rounds, args.env_steps_per_round)
@@ -157,6 +206,15 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
             vec, dummy, batched = (rates[k] for k in VARIANTS)
             print(f"{env:<20}{n:>7}" + "".join(f"{rates[k]:>17,.0f}" for k in VARIANTS)
                   + f"{vec / dummy:>10.1f}x{vec / batched:>11.1f}x", flush=True)
+    if args.breakdown_envs > 0:
+        print(f"\nms per call at {args.breakdown_envs} envs (process CPU time; jaxmarl's functions jitted and vmapped)")
+        print(f"{'env':<20}{'jaxmarl step_env':>18}{'jaxmarl reset':>15}{'SMAXVecEnv.step':>17}{'step_env share':>16}")
+        res["breakdown"] = []
+        for env in args.envs:
+            parts = breakdown(env, args.breakdown_envs, args.rounds)
+            res["breakdown"].append({"env": env, "n_envs": args.breakdown_envs, **parts})
+            step_env, reset, whole = parts["jaxmarl step_env"], parts["jaxmarl reset"], parts["SMAXVecEnv.step"]
+            print(f"{env:<20}{step_env:>18.2f}{reset:>15.2f}{whole:>17.2f}{step_env / whole:>15.0%}", flush=True)
     if args.learn_rollouts > 0:
         print(f"\n{args.learn_algo}.learn on {args.learn_env}, {args.learn_rollouts} rollouts of the preset's layout")
         print(f"{'vec env':<12}{'learn env-steps/s':>19}{'rollout env-steps/s':>21}{'env share of rollout':>22}")
@@ -176,9 +234,10 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     p.add_argument("--envs", nargs="+", default=["smax_3m", "smax_3s5z_vs_3s6z"], help="registered SMAX envs")
-    p.add_argument("--n-envs", nargs="+", type=int, default=[8, 32, 128], help="numbers of envs")
+    p.add_argument("--n-envs", nargs="*", type=int, default=[8, 32, 128], help="numbers of envs (none: no table)")
     p.add_argument("--rounds", type=int, default=5, help="interleaved rounds per cell")
     p.add_argument("--env-steps-per-round", type=int, default=1024, help="env steps per variant and round")
+    p.add_argument("--breakdown-envs", type=int, default=32, help="envs for the step breakdown (0 skips it)")
     p.add_argument("--learn-algo", default="rpmat", help="preset for the learn measurement")
     p.add_argument("--learn-env", default="smax_3s5z_vs_3s6z", help="env for the learn measurement")
     p.add_argument("--learn-rollouts", type=int, default=2, help="rollouts per learn (0 skips it)")
