@@ -97,13 +97,14 @@ smax_controls() {  # MAT with a random order every step, and rpmat whose rank lo
     done | queue
 }
 
-smax_hetero() {  # SMAX 3s5z_vs_3s6z (8 against 9, two unit types: the paper's SMAC map) at 1M, the presets'
-    # own settings; one seed of every algorithm before the next seed
+smax_hetero() {  # SMAX 3s5z_vs_3s6z (8 against 9, two unit types: the paper's SMAC map) at 1M, one seed of
+    # every algorithm before the next seed; ALGOS (default: the four presets), SETTING (default: the presets'
+    # own settings; a SETTINGS name for rpmat), MAP and STEPS change what runs
     local map=${MAP:-smax_3s5z_vs_3s6z} steps=${STEPS:-1000000} group
     group=${map}_$((steps / 1000))k
     for seed in $SEEDS; do
-        for algo in rpmat mat pmat mappo; do
-            echo "run $group default $algo $seed $steps --env $map --eval-freq 25000 --eval-episodes 32"
+        for algo in ${ALGOS:-rpmat mat pmat mappo}; do
+            echo "run $group ${SETTING:-default} $algo $seed $steps --env $map --eval-freq 25000 --eval-episodes 32"
         done
     done | queue
 }
