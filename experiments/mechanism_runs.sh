@@ -24,6 +24,7 @@ declare -A SETTINGS=(
     [hard_logit]="policy_kwargs:dict(role_assign='hard', score_form='logit')"
     [paper_scale5]="policy_kwargs:dict(role_assign='soft', score_form='paper', score_scale=5.0)"
     [paper_detach]="policy_kwargs:dict(role_assign='soft', score_form='paper', encoder_rank_grad=False)"
+    [raw_rank]="rank_advantage:'raw'"
 )
 ORDER_N2=(--env order_game --eval-freq 5000 --eval-episodes 32
           --env-kwargs n_agents:2 n_symbols:4 episode_length:4 reveal:first)

@@ -43,6 +43,9 @@ from sb3_rpmat.policies import RPMATPolicy, TensorDict
 from sb3_rpmat.role_memory import RoleMemory
 from sb3_rpmat.rollout import RolloutMixin
 
+#: ``RPMAT(rank_advantage=...)``: the rank loss's per-step advantage, centred over the rollout or as it is
+RANK_ADVANTAGES = ("centred", "raw")
+
 
 class RPMAT(RolloutMixin, PPO):
     """Role-Guided Prioritized Multi-Agent Transformer, trained with PPO.
@@ -62,6 +65,16 @@ class RPMAT(RolloutMixin, PPO):
     :param order_ent_coef: weight of the order entropy bonus
     :param clip_range_rank: clip range of the rank ratio, one ratio over the whole order
         (``None``: same as ``clip_range``)
+    :param rank_advantage: the advantage of Eq 13, one per step: ``"centred"`` (default): the
+        step's team advantage (the mean over its alive agents of the normalised per-agent
+        advantages) minus the rollout's mean of it; ``"raw"``: the team advantage as it is. The
+        per-agent advantages are normalised over alive agent-steps, so where agents die (SMAX)
+        the steps' team advantages do not average to 0: steps with few agents left weigh as much
+        as full ones and tend to have low advantages. A negative mean lowers the probability of
+        every sampled order, which with n! orders and a few thousand samples acts as an order
+        entropy bonus: measured on SMAX 3s5z_vs_3s6z (``"raw"``), the scores fell into the
+        sigmoid's flat end (mean 0.001) and the orders stayed uniform for 1M steps. Where every
+        agent stays alive (MaMuJoCo) the mean is already 0 and the two agree.
     :param normalize_values: train the value head on running-normalised targets (MAT's ValueNorm)
     :param value_norm_update: when the value normaliser takes in returns: ``"minibatch"`` (MAT:
         each minibatch's returns update the statistics right before they normalise that
@@ -109,6 +122,7 @@ class RPMAT(RolloutMixin, PPO):
         distinct_form: str = "paper",
         order_ent_coef: float = 0.0,
         clip_range_rank: float | None = 0.2,
+        rank_advantage: str = "centred",
         normalize_values: bool = True,
         value_norm_update: str = "minibatch",
         huber_delta: float | None = 10.0,
@@ -124,6 +138,8 @@ class RPMAT(RolloutMixin, PPO):
             raise ValueError(f"distinct_form must be one of {DISTINCT_FORMS}, got {distinct_form!r}")
         if clip_range_rank is not None and clip_range_rank <= 0:
             raise ValueError(f"clip_range_rank must be > 0 (or None: clip_range), got {clip_range_rank}")
+        if rank_advantage not in RANK_ADVANTAGES:
+            raise ValueError(f"rank_advantage must be one of {RANK_ADVANTAGES}, got {rank_advantage!r}")
         self.rank_coef = rank_coef
         self.distinct_coef = distinct_coef
         self.consist_coef = consist_coef
@@ -131,6 +147,7 @@ class RPMAT(RolloutMixin, PPO):
         self.distinct_form = distinct_form
         self.order_ent_coef = order_ent_coef
         self.clip_range_rank = clip_range_rank
+        self.rank_advantage = rank_advantage
         if value_norm_update not in ("minibatch", "rollout"):
             raise ValueError(f"value_norm_update must be 'minibatch' or 'rollout', got {value_norm_update!r}")
         self.normalize_values = normalize_values
@@ -195,6 +212,7 @@ class RPMAT(RolloutMixin, PPO):
         clip_rank: float,
         rollout_value_stats: tuple[th.Tensor, th.Tensor] | None = None,
         deviations: bool = False,
+        rank_baseline: float = 0.0,
     ) -> dict[str, th.Tensor]:
         """Every term of Eq 15 on one minibatch, plus diagnostics; ``"loss"`` is the total.
 
@@ -206,12 +224,24 @@ class RPMAT(RolloutMixin, PPO):
             (``None``: the current statistics)
         :param deviations: also the ``max_*`` deviations of the ratios and values from the rollout's
             (what :attr:`first_minibatch_deviation` reports; training asks for them on its first minibatch)
+        :param rank_baseline: subtracted from every step's team advantage in the rank loss (training
+            passes :meth:`rank_baseline` of the rollout)
         """
         policy = self.policy
         if policy.role_encoder is None:
-            return self._losses(batch, clip, clip_vf, clip_rank, rollout_value_stats, deviations)
+            return self._losses(batch, clip, clip_vf, clip_rank, rollout_value_stats, deviations, rank_baseline)
         with policy.role_encoder.shared_prototypes():  # the role logits and L_distinct: one prototype graph
-            return self._losses(batch, clip, clip_vf, clip_rank, rollout_value_stats, deviations)
+            return self._losses(batch, clip, clip_vf, clip_rank, rollout_value_stats, deviations, rank_baseline)
+
+    def rank_baseline(self, buffer: Any) -> float:
+        """What the rank loss subtracts from the team advantages of ``buffer``'s (normalised) rollout:
+        their mean over the rollout's steps with ``rank_advantage="centred"``, else 0."""
+        if self.rank_advantage == "raw" or not self.policy.learns_order:
+            return 0.0
+        alive = buffer.observations["alive"]  # (T, E, n)
+        has_alive = alive.sum(-1) > 0
+        team = alive_mean(buffer.agent_advantages, alive)  # (T, E)
+        return float(team[has_alive].mean()) if has_alive.any() else 0.0
 
     def _losses(
         self,
@@ -221,6 +251,7 @@ class RPMAT(RolloutMixin, PPO):
         clip_rank: float,
         rollout_value_stats: tuple[th.Tensor, th.Tensor] | None,
         deviations: bool,
+        rank_baseline: float = 0.0,
     ) -> dict[str, th.Tensor]:
         policy = self.policy
         ev = policy.evaluate(batch.observations, batch.actions, batch.orders, batch.role_memory,
@@ -247,6 +278,8 @@ class RPMAT(RolloutMixin, PPO):
         if policy.learns_order:
             # Eq 13: PPO clip on the stored order's Plackett-Luce probability, global advantage
             team_adv = alive_mean(adv, alive)  # (B,)
+            if rank_baseline:
+                team_adv = (team_adv - rank_baseline) * (alive.sum(-1) > 0)
             order_ratio = order_log_ratio.exp()
             clipped = order_ratio.clamp(1 - clip_rank, 1 + clip_rank)
             out["rank_loss"] = -th.min(order_ratio * team_adv, clipped * team_adv).mean()
@@ -291,6 +324,7 @@ class RPMAT(RolloutMixin, PPO):
         buffer = self.rollout_buffer
         if self.normalize_advantage:
             buffer.normalize_advantages()
+        rank_baseline = self.rank_baseline(buffer)
         logs: dict[str, list[float]] = {}
         self.first_minibatch_deviation = {}
         continue_training = True
@@ -301,7 +335,8 @@ class RPMAT(RolloutMixin, PPO):
                 if per_minibatch:  # MAT: the targets' statistics first, then normalise with them
                     policy.value_norm.update(batch.agent_returns[batch.observations["alive"] > 0.5])
                 first = not self.first_minibatch_deviation
-                losses = self.compute_losses(batch, clip, clip_vf, clip_rank, rollout_stats, deviations=first)
+                losses = self.compute_losses(batch, clip, clip_vf, clip_rank, rollout_stats, deviations=first,
+                                             rank_baseline=rank_baseline)
                 if first:
                     self.first_minibatch_deviation = {
                         "action_ratio": float(losses["max_action_ratio_dev"]),
@@ -329,6 +364,8 @@ class RPMAT(RolloutMixin, PPO):
         if self.normalize_values and self.value_norm_update == "rollout":
             policy.value_norm.update(th.as_tensor(buffer.agent_returns[alive], device=self.device))
         logs["entropy_loss"] = [-v for v in logs.pop("entropy", [])]
+        if self.policy.learns_order:
+            logs["rank_baseline"] = [rank_baseline]
         for name, values in logs.items():
             self.logger.record(f"train/{name}", float(np.mean(values)))
         self.logger.record(

@@ -205,6 +205,39 @@ def test_rank_loss_eq13_by_hand(preset):
     assert float(losses["order_clip_fraction"]) == pytest.approx(np.mean(np.abs(ratio - 1) > 0.25), abs=1e-6)
 
 
+@pytest.mark.parametrize("preset", ["rpmat", "pmat"])
+def test_rank_advantage_centred_over_the_rollout(preset):
+    """With dead agents the steps' team advantages (alive means of advantages normalised over alive
+    agent-steps) do not average to 0; ``rank_advantage="centred"`` (the default) subtracts their
+    rollout mean, so a shift of every advantage leaves the rank loss as it is, while ``"raw"`` keeps
+    Eq 13's team advantage (baseline 0)."""
+    model = _model(preset, policy_kwargs=dict(score_scale=3.0))
+    assert model.rank_advantage == "centred"
+    buf = collect_rollout(model)
+    alive = buf.observations["alive"]
+    assert (alive.sum(-1) < alive.shape[-1]).any()  # steps with agents gone
+    buf.normalize_advantages()
+    team = (buf.agent_advantages * alive).sum(-1) / np.maximum(alive.sum(-1), 1)
+    baseline = model.rank_baseline(buf)
+    assert baseline == pytest.approx(team[alive.sum(-1) > 0].mean(), abs=1e-6)
+    assert abs(baseline) > 1e-3  # the uncentred mean is not 0 here
+    assert abs((team - baseline)[alive.sum(-1) > 0].mean()) < 1e-6
+
+    batch = next(buf.get(buf.buffer_size * buf.n_envs))
+    shifted = batch._replace(agent_advantages=batch.agent_advantages + 0.7 * batch.observations["alive"])
+    with th.no_grad():
+        centred = float(model.compute_losses(batch, 0.2, None, 0.2, rank_baseline=baseline)["rank_loss"])
+        again = float(model.compute_losses(shifted, 0.2, None, 0.2, rank_baseline=baseline + 0.7)["rank_loss"])
+        uncentred = float(model.compute_losses(batch, 0.2, None, 0.2)["rank_loss"])
+    assert centred == pytest.approx(again, abs=1e-5)
+    # at ratio 1 the rank loss is minus the mean advantage: about 0 centred, minus the baseline raw
+    assert centred == pytest.approx(0.0, abs=1e-5) and uncentred == pytest.approx(-baseline, rel=1e-3, abs=1e-5)
+    model.rank_advantage = "raw"
+    assert model.rank_baseline(buf) == 0.0
+    with pytest.raises(ValueError, match="rank_advantage"):
+        _model(preset, rank_advantage="mean")
+
+
 def _rows(batch: RPMATRolloutSamples, rows: slice) -> RPMATRolloutSamples:
     """The minibatch made of some rows of ``batch``."""
     return RPMATRolloutSamples(*[
