@@ -3,7 +3,7 @@
 #
 # Sections: `default`, then one per env name (merged over `default`, policy_kwargs merged key
 # by key). Keys: the algorithm's constructor arguments (RPMAT = PPO + rank_coef, distinct_coef,
-# consist_coef, order_ent_coef, clip_range_rank, normalize_values, huber_delta), policy_kwargs
+# consist_coef, order_ent_coef, clip_range_rank, rank_advantage, normalize_values, huber_delta), policy_kwargs
 # (RPMATPolicy's), and the experiment keys n_timesteps, n_envs, normalize, normalize_kwargs,
 # env_kwargs, eval_freq, eval_episodes, save_freq (frequencies in env steps).
 # Schedules: "lin_5e-5" decays linearly to 0.
