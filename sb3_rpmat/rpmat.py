@@ -235,10 +235,11 @@ class RPMAT(RolloutMixin, PPO):
 
     def rank_baseline(self, buffer: Any) -> float:
         """What the rank loss subtracts from the team advantages of ``buffer``'s (normalised) rollout:
-        their mean over the rollout's steps with ``rank_advantage="centred"``, else 0."""
-        if self.rank_advantage == "raw" or not self.policy.learns_order:
-            return 0.0
+        their mean over the rollout's steps with ``rank_advantage="centred"`` where some agent left
+        during the rollout, else 0."""
         alive = buffer.observations["alive"]  # (T, E, n)
+        if self.rank_advantage == "raw" or not self.policy.learns_order or (alive > 0.5).all():
+            return 0.0  # every agent in at every step: the advantages' normalisation made the mean 0 already
         has_alive = alive.sum(-1) > 0
         team = alive_mean(buffer.agent_advantages, alive)  # (T, E)
         return float(team[has_alive].mean()) if has_alive.any() else 0.0

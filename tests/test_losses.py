@@ -234,6 +234,10 @@ def test_rank_advantage_centred_over_the_rollout(preset):
     assert centred == pytest.approx(0.0, abs=1e-5) and uncentred == pytest.approx(-baseline, rel=1e-3, abs=1e-5)
     model.rank_advantage = "raw"
     assert model.rank_baseline(buf) == 0.0
+    full = _model(preset, make_order_game)  # nobody leaves: the mean is 0 already, nothing is subtracted
+    full_buf = collect_rollout(full)
+    full_buf.normalize_advantages()
+    assert (full_buf.observations["alive"] == 1).all() and full.rank_baseline(full_buf) == 0.0
     with pytest.raises(ValueError, match="rank_advantage"):
         _model(preset, rank_advantage="mean")
 
