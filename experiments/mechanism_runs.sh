@@ -25,6 +25,7 @@ declare -A SETTINGS=(
     [paper_scale5]="policy_kwargs:dict(role_assign='soft', score_form='paper', score_scale=5.0)"
     [paper_detach]="policy_kwargs:dict(role_assign='soft', score_form='paper', encoder_rank_grad=False)"
     [raw_rank]="rank_advantage:'raw'"
+    [centred]="rank_advantage:'centred'"
 )
 ORDER_N2=(--env order_game --eval-freq 5000 --eval-episodes 32
           --env-kwargs n_agents:2 n_symbols:4 episode_length:4 reveal:first)
@@ -100,9 +101,9 @@ smax_controls() {  # MAT with a random order every step, and rpmat whose rank lo
 
 smax_hetero() {  # SMAX 3s5z_vs_3s6z (8 against 9, two unit types: the paper's SMAC map) at 1M, one seed of
     # every algorithm before the next seed; ALGOS (default: the four presets), SETTING (default: the presets'
-    # own settings; a SETTINGS name for rpmat), MAP and STEPS change what runs
+    # own settings; a SETTINGS name for rpmat), MAP, STEPS and GROUP (the results folder) change what runs
     local map=${MAP:-smax_3s5z_vs_3s6z} steps=${STEPS:-1000000} group
-    group=${map}_$((steps / 1000))k
+    group=${GROUP:-${map}_$((steps / 1000))k}
     for seed in $SEEDS; do
         for algo in ${ALGOS:-rpmat mat pmat mappo}; do
             echo "run $group ${SETTING:-default} $algo $seed $steps --env $map --eval-freq 25000 --eval-episodes 32"
