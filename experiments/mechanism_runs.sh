@@ -26,7 +26,7 @@ declare -A SETTINGS=(
     [paper_detach]="policy_kwargs:dict(role_assign='soft', score_form='paper', encoder_rank_grad=False)"
     [raw_rank]="rank_advantage:'raw'"
     [centred]="rank_advantage:'centred'"
-    [centred_detach]="rank_advantage:'centred' policy_kwargs:dict(encoder_rank_grad=False)"
+    [centred_detach]="policy_kwargs:dict(encoder_rank_grad=False)"  # with the default, centred, rank advantage
 )
 ORDER_N2=(--env order_game --eval-freq 5000 --eval-episodes 32
           --env-kwargs n_agents:2 n_symbols:4 episode_length:4 reveal:first)
