@@ -100,10 +100,9 @@ def breakdown(env: str, n_envs: int, rounds: int, calls: int = 50) -> dict[str, 
         return core.step_env(key, state, {a: act[i] for i, a in enumerate(agents)})
 
     step_env, reset = jax.jit(jax.vmap(one)), jax.jit(jax.vmap(core.reset))
-    state_box = [obs]
-
     def vec_step() -> None:
-        state_box[0] = venv.step(random_valid(state_box[0]["action_mask"], rng))[0]
+        nonlocal obs
+        obs = venv.step(random_valid(obs["action_mask"], rng))[0]
 
     parts = {
         "jaxmarl step_env": lambda: jax.block_until_ready(step_env(keys, states, actions)),

@@ -34,6 +34,7 @@ Episode rules:
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from typing import Any, SupportsFloat
@@ -432,6 +433,7 @@ class JointEnv(gymnasium.Env):
         return out
 
 
+@functools.lru_cache(maxsize=64)
 def _row_groups(obs_dims: tuple[int, ...]) -> tuple[tuple[int, slice | np.ndarray], ...]:
     """The agents grouped by local size (sizes > 1): ``(size, rows)``, ``rows`` a slice where they are adjacent."""
     dims = np.asarray(obs_dims)
@@ -441,9 +443,6 @@ def _row_groups(obs_dims: tuple[int, ...]) -> tuple[tuple[int, slice | np.ndarra
         adjacent = rows[-1] - rows[0] + 1 == len(rows)
         groups.append((d, slice(int(rows[0]), int(rows[-1]) + 1) if adjacent else rows))
     return tuple(groups)
-
-
-_ROW_GROUPS: dict[tuple[int, ...], tuple[tuple[int, slice | np.ndarray], ...]] = {}
 
 
 def standardize_rows(obs: np.ndarray, obs_dims: Sequence[int], alive: np.ndarray) -> np.ndarray:
@@ -460,12 +459,8 @@ def standardize_rows(obs: np.ndarray, obs_dims: Sequence[int], alive: np.ndarray
     :param alive: ``(..., n_agents)`` bool: rows of agents that left are kept as they are
     :return: a new array of ``obs``'s shape and dtype
     """
-    key = tuple(obs_dims)
-    groups = _ROW_GROUPS.get(key)
-    if groups is None:
-        groups = _ROW_GROUPS.setdefault(key, _row_groups(key))
     out = obs.copy()
-    for d, rows in groups:
+    for d, rows in _row_groups(tuple(obs_dims)):
         x = obs[..., rows, :d]  # (..., k, d)
         # the ufuncs of ndarray.mean and ndarray.std, in their order (same float32 results, less overhead)
         centred = x - np.add.reduce(x, axis=-1, keepdims=True) / d

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The runs that compare settings of RPMAT's order and role mechanism, and the SMAX runs, behind
-# docs/results.md ("The order and the roles", "SMAX 2s3z"). Run folders land in
+# docs/results.md ("The order and the roles", "SMAX 2s3z", "SMAX 3s5z_vs_3s6z"). Run folders land in
 # ${LOGS:-logs/mechanism}/<group>/<setting>/<algo>/<env>_<k>/.
 # Usage: bash experiments/mechanism_runs.sh [order_n4|order_n2|order_n2_baselines|smax|smax_scale5|smax_controls|smax_hetero|collect]
 #   order_n4, order_n2, order_n2_baselines, smax, smax_scale5, smax_controls, smax_hetero: run that group's runs,
@@ -25,7 +25,7 @@ declare -A SETTINGS=(
     [paper_scale5]="policy_kwargs:dict(role_assign='soft', score_form='paper', score_scale=5.0)"
     [paper_detach]="policy_kwargs:dict(role_assign='soft', score_form='paper', encoder_rank_grad=False)"
     [raw_rank]="rank_advantage:'raw'"
-    [centred]="rank_advantage:'centred'"
+    [centred]="rank_advantage:'centred'"  # the default, named so its runs stand apart from the raw ones
     [centred_detach]="policy_kwargs:dict(encoder_rank_grad=False)"  # with the default, centred, rank advantage
 )
 ORDER_N2=(--env order_game --eval-freq 5000 --eval-episodes 32

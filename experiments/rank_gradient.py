@@ -23,9 +23,9 @@ from sb3_rpmat import experiment  # noqa: E402
 from sb3_rpmat.presets import make_model  # noqa: E402
 
 
-def grad_norm(loss: th.Tensor, module: th.nn.Module, params: th.nn.Module) -> float:
-    """L2 norm of ``loss``'s gradient over ``module``'s parameters (``params``' gradients cleared first)."""
-    params.zero_grad()
+def grad_norm(loss: th.Tensor, model: th.nn.Module, module: th.nn.Module) -> float:
+    """L2 norm of ``loss``'s gradient over ``module``'s parameters (``model``'s gradients cleared first)."""
+    model.zero_grad()
     loss.backward(retain_graph=True)
     return float(th.sqrt(sum((p.grad**2).sum() for p in module.parameters() if p.grad is not None)))
 
@@ -48,9 +48,8 @@ def main(args: argparse.Namespace) -> dict[str, dict[str, float]]:
     clip = float(model.clip_range(1.0))
     out: dict[str, dict[str, float]] = {}
     print(f"{args.algo} on {args.env}, seed {args.seed}: one rollout of {buffer.buffer_size} x {buffer.n_envs} steps")
-    head = ("rank advantage", "baseline", "encoder: rank", "policy", "value", "all: rank", "ppo")
-    widths = (16, 10, 15, 9, 9, 11, 8)
-    print(f"{head[0]:<16}" + "".join(f"{h:>{w}}" for h, w in zip(head[1:], widths[1:])))
+    print(f"{'rank advantage':<16}{'baseline':>10}{'encoder: rank':>15}{'policy':>9}{'value':>9}"
+          f"{'all: rank':>11}{'ppo':>8}")
     clip_rank = clip if model.clip_range_rank is None else float(model.clip_range_rank)
     for form in ("raw", "centred"):
         model.rank_advantage = form
@@ -60,9 +59,9 @@ def main(args: argparse.Namespace) -> dict[str, dict[str, float]]:
         value = model.vf_coef * losses["value_loss"]
         row = {
             "baseline": baseline,
-            "encoder_rank": grad_norm(rank, policy.encoder, policy),
-            "encoder_policy": grad_norm(losses["policy_loss"], policy.encoder, policy),
-            "encoder_value": grad_norm(value, policy.encoder, policy),
+            "encoder_rank": grad_norm(rank, policy, policy.encoder),
+            "encoder_policy": grad_norm(losses["policy_loss"], policy, policy.encoder),
+            "encoder_value": grad_norm(value, policy, policy.encoder),
             "all_rank": grad_norm(rank, policy, policy),
             "all_ppo": grad_norm(losses["policy_loss"] + value, policy, policy),
         }
