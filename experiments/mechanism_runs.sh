@@ -113,11 +113,14 @@ smax_hetero() {  # SMAX 3s5z_vs_3s6z (8 against 9, two unit types: the paper's S
 }
 
 collect() {
-    local group run setting algo seed out labels metric label dir reference
+    local group run setting algo seed out labels metric label dir reference runs
     for group in ${ONLY:-order_first_n4_150k order_first_n2_40k smax_2s3z smax_3s5z_vs_3s6z_1000k}; do
         [ -d "$LOGS/$group" ] || continue
         labels=()
-        for run in "$LOGS/$group"/*/*/*/; do
+        # finished runs only (experiment.is_finished): a run still going has a partial evaluations.npz
+        mapfile -t runs < <("$PY" -c 'import sys; from sb3_rpmat.experiment import is_finished
+print("\n".join(d for d in sys.argv[1:] if is_finished(d)))' "$LOGS/$group"/*/*/*/)
+        for run in "${runs[@]}"; do
             [ -f "$run/evaluations.npz" ] || continue
             setting=$(basename "$(dirname "$(dirname "$run")")")
             algo=$(basename "$(dirname "$run")")
