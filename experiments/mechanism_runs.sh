@@ -2,8 +2,8 @@
 # The runs that compare settings of RPMAT's order and role mechanism, and the SMAX runs, behind
 # docs/results.md ("The order and the roles", "SMAX 2s3z", "SMAX 3s5z_vs_3s6z"). Run folders land in
 # ${LOGS:-logs/mechanism}/<group>/<setting>/<algo>/<env>_<k>/.
-# Usage: bash experiments/mechanism_runs.sh [order_n4|order_n2|order_n2_baselines|smax|smax_scale5|smax_controls|smax_hetero|collect]
-#   order_n4, order_n2, order_n2_baselines, smax, smax_scale5, smax_controls, smax_hetero: run that group's runs,
+# Usage: bash experiments/mechanism_runs.sh [order_n4|order_n2|order_n2_baselines|smax|smax_scale5|smax_controls|smax_rpmat|smax_hetero|collect]
+#   order_n4, order_n2, order_n2_baselines, smax, smax_scale5, smax_controls, smax_rpmat, smax_hetero: run that group's runs,
 #   ${JOBS:-2} at a time (one torch thread each).
 #   collect (ONLY="group ..." for some groups): copy the finished runs (evaluations.npz, config.yml,
 #   command.txt, the order and role diagnostics as liveness.csv; no zips) into
@@ -27,6 +27,8 @@ declare -A SETTINGS=(
     [raw_rank]="rank_advantage:'raw'"
     [centred]="rank_advantage:'centred'"  # the default, named so its runs stand apart from the raw ones
     [centred_detach]="policy_kwargs:dict(encoder_rank_grad=False)"  # with the default, centred, rank advantage
+    [rank1e-1]="rank_coef:0.1"   # smaller rank-loss weights: at 1 its gradient on the encoder is ~14x the
+    [rank1e-2]="rank_coef:0.01"  # policy loss's on SMAX (experiments/rank_gradient.py)
 )
 ORDER_N2=(--env order_game --eval-freq 5000 --eval-episodes 32
           --env-kwargs n_agents:2 n_symbols:4 episode_length:4 reveal:first)
@@ -97,6 +99,12 @@ smax_controls() {  # MAT with a random order every step, and rpmat whose rank lo
     for seed in $SEEDS; do
         echo "run smax_2s3z default mat_random $seed 300000 \"\${SMAX[@]}\""
         echo "run smax_2s3z paper_detach rpmat $seed 300000 \"\${SMAX[@]}\""
+    done | queue
+}
+
+smax_rpmat() {  # rpmat at SETTING (a SETTINGS name) on SMAX 2s3z at 300k, as in smax
+    for seed in $SEEDS; do
+        echo "run smax_2s3z ${SETTING:?SETTING names the rpmat setting} rpmat $seed 300000 \"\${SMAX[@]}\""
     done | queue
 }
 
