@@ -8,3 +8,23 @@ default:
   consist_coef: 0.01      # lambda_consist (Eq 7, 14)
   order_ent_coef: 0.0
   policy_kwargs: {n_roles: 4, role_hidden: 64, history_len: 8}
+
+# SMAX: rank-loss weight 0.1. At 1 the rank loss's gradient on the shared encoder is ~14x the
+# policy loss's on 3s5z_vs_3s6z (experiments/rank_gradient.py); on SMAX 2s3z (300k steps, seeds
+# 0-2, docs/results.md "SMAX 2s3z") 0.1 ended at a win rate of 0.775 +- 0.076 against 0.648 +- 0.111
+# at 1 and below both at 0.01. MaMuJoCo and the order game keep 1: not measured there.
+smax_3s5z_vs_3s6z: &smax
+  rank_coef: 0.1
+smax_3m: *smax
+smax_2s3z: *smax
+smax_3s5z: *smax
+smax_8m: *smax
+smax_25m: *smax
+smax_5m_vs_6m: *smax
+smax_10m_vs_11m: *smax
+smax_27m_vs_30m: *smax
+smax_3s_vs_5z: *smax
+smax_6h_vs_8z: *smax
+smax_smacv2_5_units: *smax
+smax_smacv2_10_units: *smax
+smax_smacv2_20_units: *smax
