@@ -29,6 +29,7 @@ declare -A SETTINGS=(
     [centred_detach]="policy_kwargs:dict(encoder_rank_grad=False)"  # with the default, centred, rank advantage
     [rank1e-1]="rank_coef:0.1"   # smaller rank-loss weights: at 1 its gradient on the encoder is ~14x the
     [rank1e-2]="rank_coef:0.01"  # policy loss's on SMAX (experiments/rank_gradient.py)
+    [rankclip0.05]="clip_range_rank:0.05"  # the rank ratio clipped as SMAX's actions are (PMAT's choice)
 )
 ORDER_N2=(--env order_game --eval-freq 5000 --eval-episodes 32
           --env-kwargs n_agents:2 n_symbols:4 episode_length:4 reveal:first)
