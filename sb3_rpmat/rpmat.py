@@ -355,7 +355,9 @@ class RPMAT(RolloutMixin, PPO):
                     break
                 policy.optimizer.zero_grad()
                 losses["loss"].backward()
-                th.nn.utils.clip_grad_norm_(policy.parameters(), self.max_grad_norm)
+                norm = float(th.nn.utils.clip_grad_norm_(policy.parameters(), self.max_grad_norm))
+                logs.setdefault("grad_norm", []).append(norm)  # before the clip
+                logs.setdefault("grad_clipped_share", []).append(float(norm > self.max_grad_norm))
                 policy.optimizer.step()
             self._n_updates += 1
             if not continue_training:

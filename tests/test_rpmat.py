@@ -277,6 +277,21 @@ def test_loss_terms_per_preset(preset, has_rank, has_roles):
     assert ("train/rank_loss" in logged) == has_rank
 
 
+def test_gradient_norm_is_logged_before_the_clip():
+    """train/grad_norm is the total gradient norm before the clip; the clipped share counts the minibatches above it."""
+    logged = {}
+    for max_norm in (1e-8, 1e8):
+        model = small_model("rpmat", n_epochs=2, batch_size=16, max_grad_norm=max_norm)
+        model.learn(32)
+        logged[max_norm] = dict(model.logger.name_to_value)
+    for values in logged.values():
+        assert values["train/grad_norm"] > 1e-6
+    assert logged[1e-8]["train/grad_clipped_share"] == 1.0
+    assert logged[1e8]["train/grad_clipped_share"] == 0.0
+    # the same seed and data: the first minibatch's norm does not depend on the clip, later ones do
+    assert logged[1e-8]["train/grad_norm"] != logged[1e8]["train/grad_norm"]
+
+
 def test_role_history_restarts_at_episode_boundaries():
     th.manual_seed(0)
     encoder = RoleEncoder(obs_dim=6, n_roles=3, hidden=16)
