@@ -16,7 +16,7 @@ LOGS=${LOGS:-logs/mechanism}
 SEEDS=${SEEDS:-"0 1 2"}
 JOBS=${JOBS:-2}
 
-# setting name -> --hyperparams of rpmat
+# setting name -> --hyperparams items, separated by ";" (applied to whichever algorithm runs)
 declare -A SETTINGS=(
     [default]=""
     [paper]="policy_kwargs:dict(role_assign='soft', score_form='paper')"
@@ -30,6 +30,9 @@ declare -A SETTINGS=(
     [rank1e-1]="rank_coef:0.1"   # smaller rank-loss weights: at 1 its gradient on the encoder is ~14x the
     [rank1e-2]="rank_coef:0.01"  # policy loss's on SMAX (experiments/rank_gradient.py)
     [rankclip0.05]="clip_range_rank:0.05"  # the rank ratio clipped as SMAX's actions are (PMAT's choice)
+    # SMAX update layouts for the transformer presets (default: 5 epochs of one 3,200-sample minibatch)
+    [epochs15]="n_epochs:15"  # the epochs of MAT's train_smac.sh and of PMAT's MMM2 script
+    [dense]="n_epochs:10;batch_size:800;clip_range:0.2"  # 40 minibatches per update, as the mappo section's
 )
 ORDER_N2=(--env order_game --eval-freq 5000 --eval-episodes 32
           --env-kwargs n_agents:2 n_symbols:4 episode_length:4 reveal:first)
@@ -38,11 +41,11 @@ ORDER_N4=(--env order_game --eval-freq 10000 --eval-episodes 32
 SMAX=(--env smax_2s3z --eval-freq 25000 --eval-episodes 32)
 
 run() {  # run GROUP SETTING ALGO SEED STEPS train.py-args...
-    local group=$1 setting=$2 algo=$3 seed=$4 steps=$5 hp
+    local group=$1 setting=$2 algo=$3 seed=$4 steps=$5 hp=()
     shift 5
-    hp=${SETTINGS[$setting]:-}
+    [ -z "${SETTINGS[$setting]:-}" ] || IFS=';' read -ra hp <<< "${SETTINGS[$setting]}"
     "$PY" train.py --algo "$algo" -n "$steps" --seed "$seed" --no-progress -f "$LOGS/$group/$setting" \
-        --save-freq 0 "$@" ${hp:+--hyperparams "$hp"} > /dev/null
+        --save-freq 0 "$@" ${hp[@]+--hyperparams "${hp[@]}"} > /dev/null
 }
 
 queue() {  # read "run ..." lines on stdin, run them $JOBS at a time
