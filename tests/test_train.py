@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import fnmatch
 import os
 import shutil
 import signal
@@ -329,13 +330,34 @@ def test_a_resume_to_a_larger_total_rewrites_it_and_the_old_final_zip_no_longer_
 def test_every_hyperparameter_section_is_valid(algo):
     sections = experiment._read_sections(experiment.HYPERPARAMS_DIR / f"{algo}.yml")
     assert "default" in sections
-    unknown_envs = set(sections) - set(envs.list_envs()) - {"default"}
+    known = envs.list_envs()
+    unknown_envs = {name for name in set(sections) - set(known) - {"default"}
+                    if not (experiment.is_pattern(name) and fnmatch.filter(known, name))}
     assert not unknown_envs, f"sections for unregistered envs: {unknown_envs}"
     for env in envs.list_envs():
         hp = experiment.load_hyperparams(algo, env)
         experiment.validate_hyperparams(algo, hp)
         assert hp["n_steps"] * hp["n_envs"] >= hp["batch_size"], env
     assert experiment.load_hyperparams(algo, "order_game")["gamma"] == 0.0
+
+
+def test_pattern_sections_sit_between_default_and_the_env_section(tmp_path):
+    conf = tmp_path / "mat.yml"
+    conf.write_text(
+        "default: {gamma: 0.9, n_epochs: 2, policy_kwargs: {n_embd: 16, n_block: 1}}\n"
+        '"smax_*": {gamma: 0.5, n_epochs: 3, policy_kwargs: {n_embd: 32}}\n'
+        '"smax_3*": {n_epochs: 4}\n'
+        "smax_3m: {gamma: 0.1}\n"
+    )
+    hp = experiment.load_hyperparams("mat", "smax_3m", conf_file=conf)
+    assert hp["gamma"] == 0.1 and hp["n_epochs"] == 4  # own section, then the later pattern
+    assert hp["policy_kwargs"] == {"n_embd": 32, "n_block": 1}  # merged key by key
+    assert experiment.load_hyperparams("mat", "smax_2s3z", conf_file=conf)["n_epochs"] == 3
+    assert experiment.load_hyperparams("mat", "ant8x1", conf_file=conf) == {
+        "gamma": 0.9, "n_epochs": 2, "policy_kwargs": {"n_embd": 16, "n_block": 1}}
+    # the shipped files: every SMAX map, however registered, gets the SMAC layout of the transformers
+    assert experiment.load_hyperparams("rpmat", "smax_27m_vs_30m")["clip_range_rank"] == 0.05
+    assert experiment.load_hyperparams("mat", "smax_27m_vs_30m")["batch_size"] == 3200
 
 
 def test_parse_values_and_schedules():

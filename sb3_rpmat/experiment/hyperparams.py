@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import fnmatch
 import inspect
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -147,14 +148,29 @@ def load_hyperparams(algo: str, env: str, conf_file: str | Path | None = None) -
     ``make_model(algo, env, env_name=env)`` applies them directly.
 
     :param algo: a preset name
-    :param env: an env name; envs without a section get the default one
+    :param env: an env name; envs without a section of their own get the default one and the
+        pattern sections their name matches (:func:`env_section`)
     :param conf_file: another YAML file with the same layout
     :return: the merged section (a new dict)
     """
     get_algo(algo)
     path = Path(conf_file) if conf_file else HYPERPARAMS_DIR / f"{algo}.yml"
-    sections = _read_sections(path)
-    return merge(sections.get("default", {}), sections.get(env, {}))
+    return env_section(_read_sections(path), env)
+
+
+def is_pattern(name: str) -> bool:
+    """Whether a section name is a glob pattern over env names (``smax_*``) rather than one env."""
+    return any(char in name for char in "*?[")
+
+
+def env_section(sections: Mapping[str, Mapping[str, Any]], env: str) -> dict[str, Any]:
+    """What ``env`` gets from a file's sections: ``default``, then every pattern section matching it
+    (``smax_*``, in file order, a parent file's first), then its own section, each merged over the last."""
+    merged = merge(sections.get("default", {}), {})
+    for name, section in sections.items():
+        if is_pattern(name) and fnmatch.fnmatchcase(env, name):
+            merged = merge(merged, section)
+    return merge(merged, sections.get(env, {}))
 
 
 def _init_params(cls: type, follow_kwargs: bool) -> set[str]:

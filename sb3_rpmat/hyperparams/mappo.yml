@@ -65,18 +65,5 @@ grf_3v1: &discrete_long
   ent_coef: 0.01
 grf_counterattack_easy: *discrete_long
 grf_pass_shoot: *discrete_long
-# SMAX: the GRF settings (8 envs x 200 steps, minibatches of 400), on every map
-smax_3s5z_vs_3s6z: *discrete_long
-smax_3m: *discrete_long
-smax_2s3z: *discrete_long
-smax_3s5z: *discrete_long
-smax_8m: *discrete_long
-smax_25m: *discrete_long
-smax_5m_vs_6m: *discrete_long
-smax_10m_vs_11m: *discrete_long
-smax_27m_vs_30m: *discrete_long
-smax_3s_vs_5z: *discrete_long
-smax_6h_vs_8z: *discrete_long
-smax_smacv2_5_units: *discrete_long
-smax_smacv2_10_units: *discrete_long
-smax_smacv2_20_units: *discrete_long
+# SMAX: the GRF settings (8 envs x 200 steps, minibatches of 400), on every smax_ map
+"smax_*": *discrete_long

@@ -15,19 +15,6 @@ default:
 # docs/results.md "SMAX 2s3z"): weight 1, clip 0.2: 0.648 +- 0.111 win rate; 0.1, 0.2: 0.775 +- 0.076;
 # 0.01, 0.2: 0.642 +- 0.152; 0.1, 0.05: 0.831 +- 0.054. MaMuJoCo and the order game keep 1 and 0.2:
 # not measured there.
-smax_3s5z_vs_3s6z: &smax
+"smax_*":
   rank_coef: 0.1
   clip_range_rank: 0.05
-smax_3m: *smax
-smax_2s3z: *smax
-smax_3s5z: *smax
-smax_8m: *smax
-smax_25m: *smax
-smax_5m_vs_6m: *smax
-smax_10m_vs_11m: *smax
-smax_27m_vs_30m: *smax
-smax_3s_vs_5z: *smax
-smax_6h_vs_8z: *smax
-smax_smacv2_5_units: *smax
-smax_smacv2_10_units: *smax
-smax_smacv2_20_units: *smax

@@ -1,8 +1,9 @@
 # Shared settings of the transformer presets (rpmat, pmat, rpmat_fix, rpmat_random, mat,
 # mat_random): those files say `inherit: transformer` and add their own keys. Not an algorithm.
 #
-# Sections: `default`, then one per env name (merged over `default`, policy_kwargs merged key
-# by key). Keys: the algorithm's constructor arguments (RPMAT = PPO + rank_coef, distinct_coef,
+# Sections: `default`, patterns over env names ("smax_*") and env names; an env gets `default`,
+# the patterns it matches (in file order), then its own, each merged over the last (policy_kwargs
+# merged key by key). Keys: the algorithm's constructor arguments (RPMAT = PPO + rank_coef, distinct_coef,
 # consist_coef, order_ent_coef, clip_range_rank, rank_advantage, normalize_values, huber_delta), policy_kwargs
 # (RPMATPolicy's), and the experiment keys n_timesteps, n_envs, normalize, normalize_kwargs,
 # env_kwargs, eval_freq, eval_episodes, save_freq (frequencies in env steps).
@@ -103,11 +104,11 @@ grf_3v1: &discrete_long
 grf_counterattack_easy: *discrete_long
 grf_pass_shoot: *discrete_long
 
-# SMAX (every map): MAT's SMAC layout, 32 envs x 100 steps = 3200 samples per update in ONE
+# SMAX (every smax_ map): MAT's SMAC layout, 32 envs x 100 steps = 3200 samples per update in ONE
 # minibatch, lr 5e-4, 5 epochs, clip 0.05, entropy 0.01, ValueNorm + Huber 10 (the default
 # section's normalize_values and huber_delta); raw observations. The envs step as one batched
 # JAX state (--vec-env auto). The paper trains 3s5z_vs_3s6z for 10M steps (-n 1e7); not tuned here.
-smax_3s5z_vs_3s6z: &smac
+"smax_*":
   n_timesteps: 5.0e6
   n_envs: 32
   normalize: false
@@ -119,16 +120,3 @@ smax_3s5z_vs_3s6z: &smac
   n_epochs: 5
   clip_range: 0.05
   ent_coef: 0.01
-smax_3m: *smac
-smax_2s3z: *smac
-smax_3s5z: *smac
-smax_8m: *smac
-smax_25m: *smac
-smax_5m_vs_6m: *smac
-smax_10m_vs_11m: *smac
-smax_27m_vs_30m: *smac
-smax_3s_vs_5z: *smac
-smax_6h_vs_8z: *smac
-smax_smacv2_5_units: *smac
-smax_smacv2_10_units: *smac
-smax_smacv2_20_units: *smac
