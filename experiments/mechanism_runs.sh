@@ -36,6 +36,8 @@ declare -A SETTINGS=(
     # SMAX update layouts for the transformer presets (default: 5 epochs of one 3,200-sample minibatch)
     [epochs15]="n_epochs:15"  # the epochs of MAT's train_smac.sh and of PMAT's MMM2 script
     [dense]="n_epochs:10;batch_size:800;clip_range:0.2"  # 40 minibatches per update, as the mappo section's
+    [clip0.2]="clip_range:0.2"  # the default layout with PPO's usual clip
+    [dense20]="n_epochs:5;batch_size:800;clip_range:0.2"  # 20 minibatches per update: dense at half the steps
 )
 ORDER_N2=(--env order_game --eval-freq 5000 --eval-episodes 32
           --env-kwargs n_agents:2 n_symbols:4 episode_length:4 reveal:first)
