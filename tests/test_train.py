@@ -357,7 +357,7 @@ def test_pattern_sections_sit_between_default_and_the_env_section(tmp_path):
         "gamma": 0.9, "n_epochs": 2, "policy_kwargs": {"n_embd": 16, "n_block": 1}}
     # the shipped files: every SMAX map, however registered, gets the SMAC layout of the transformers
     assert experiment.load_hyperparams("rpmat", "smax_27m_vs_30m")["clip_range_rank"] == 0.05
-    assert experiment.load_hyperparams("mat", "smax_27m_vs_30m")["batch_size"] == 3200
+    assert experiment.load_hyperparams("mat", "smax_27m_vs_30m")["batch_size"] == 800
 
 
 def test_parse_values_and_schedules():

@@ -104,10 +104,13 @@ grf_3v1: &discrete_long
 grf_counterattack_easy: *discrete_long
 grf_pass_shoot: *discrete_long
 
-# SMAX (every smax_ map): MAT's SMAC layout, 32 envs x 100 steps = 3200 samples per update in ONE
-# minibatch, lr 5e-4, 5 epochs, clip 0.05, entropy 0.01, ValueNorm + Huber 10 (the default
-# section's normalize_values and huber_delta); raw observations. The envs step as one batched
-# JAX state (--vec-env auto). The paper trains 3s5z_vs_3s6z for 10M steps (-n 1e7); not tuned here.
+# SMAX (every smax_ map): MAT's SMAC rollout, 32 envs x 100 steps = 3200 samples per update, lr
+# 5e-4, 5 epochs, entropy 0.01, ValueNorm + Huber 10 (the default section's normalize_values and
+# huber_delta), raw observations; but 4 minibatches of 800 per epoch and clip 0.2, not MAT's one
+# minibatch and clip 0.05. On SMAX 2s3z at 300k (seeds 0-2, docs/results.md "SMAX 2s3z"), mat's
+# win rate went from 0.740 +- 0.023 (MAT's layout) to 0.996 +- 0.006, reaching 0.8 at 125k instead
+# of 242k, at about the same cost per env step; clip 0.2 alone gave 0.729 +- 0.144. The envs step
+# as one batched JAX state (--vec-env auto). The paper trains 3s5z_vs_3s6z for 10M steps (-n 1e7).
 "smax_*":
   n_timesteps: 5.0e6
   n_envs: 32
@@ -116,7 +119,7 @@ grf_pass_shoot: *discrete_long
   eval_episodes: 32
   learning_rate: 5.0e-4
   n_steps: 100
-  batch_size: 3200
+  batch_size: 800
   n_epochs: 5
-  clip_range: 0.05
+  clip_range: 0.2
   ent_coef: 0.01
