@@ -166,7 +166,7 @@ def is_pattern(name: str) -> bool:
 def env_section(sections: Mapping[str, Mapping[str, Any]], env: str) -> dict[str, Any]:
     """What ``env`` gets from a file's sections: ``default``, then every pattern section matching it
     (``smax_*``, in file order, a parent file's first), then its own section, each merged over the last."""
-    merged = merge(sections.get("default", {}), {})
+    merged = dict(sections.get("default", {}))
     for name, section in sections.items():
         if is_pattern(name) and fnmatch.fnmatchcase(env, name):
             merged = merge(merged, section)

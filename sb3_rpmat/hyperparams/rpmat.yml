@@ -11,7 +11,8 @@ default:
 
 # SMAX: rank-loss weight 0.1 and the rank ratio clipped at 0.05, chosen with MAT's SMAC layout
 # (one minibatch, actions clipped at 0.05 too, as PMAT clips both); the layout is now 4
-# minibatches with actions clipped at 0.2 (transformer.yml), and the rank clip was kept. At weight 1 the rank loss's gradient on the shared encoder is ~14x the policy loss's on
+# minibatches with actions clipped at 0.2 (transformer.yml), and the rank clip was kept. At
+# weight 1 the rank loss's gradient on the shared encoder is ~14x the policy loss's on
 # 3s5z_vs_3s6z (experiments/rank_gradient.py). On SMAX 2s3z (300k steps, seeds 0-2,
 # docs/results.md "SMAX 2s3z"): weight 1, clip 0.2: 0.648 +- 0.111 win rate; 0.1, 0.2: 0.775 +- 0.076;
 # 0.01, 0.2: 0.642 +- 0.152; 0.1, 0.05: 0.831 +- 0.054. MaMuJoCo and the order game keep 1 and 0.2:
