@@ -38,6 +38,10 @@ declare -A SETTINGS=(
     [dense]="n_epochs:10;batch_size:800;clip_range:0.2"  # 40 minibatches per update, as the mappo section's
     [clip0.2]="clip_range:0.2"  # the default layout with PPO's usual clip
     [dense20]="n_epochs:5;batch_size:800;clip_range:0.2"  # 20 minibatches per update: dense at half the steps
+    # sharper orders over rpmat's defaults: the paper's form with logits up to 5 (one agent first with
+    # probability up to 0.95 for n = 8), or unbounded logits
+    [scale5]="policy_kwargs:dict(score_scale=5.0)"
+    [logit]="policy_kwargs:dict(score_form='logit')"
 )
 ORDER_N2=(--env order_game --eval-freq 5000 --eval-episodes 32
           --env-kwargs n_agents:2 n_symbols:4 episode_length:4 reveal:first)
