@@ -42,6 +42,10 @@ declare -A SETTINGS=(
     # probability up to 0.95 for n = 8), or unbounded logits
     [scale5]="policy_kwargs:dict(score_scale=5.0)"
     [logit]="policy_kwargs:dict(score_form='logit')"
+    # the same logits up to 5 with the rank ratio clipped at 0.2 (at rpmat's SMAX clip, 0.05, orders stayed
+    # near uniform), with the rank loss on the shared encoder or kept off it (then at weight 1)
+    [scale5_clip0.2]="policy_kwargs:dict(score_scale=5.0);clip_range_rank:0.2"
+    [sharp]="policy_kwargs:dict(score_scale=5.0, encoder_rank_grad=False);clip_range_rank:0.2;rank_coef:1.0"
 )
 ORDER_N2=(--env order_game --eval-freq 5000 --eval-episodes 32
           --env-kwargs n_agents:2 n_symbols:4 episode_length:4 reveal:first)
