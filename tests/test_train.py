@@ -356,7 +356,9 @@ def test_pattern_sections_sit_between_default_and_the_env_section(tmp_path):
     assert experiment.load_hyperparams("mat", "ant8x1", conf_file=conf) == {
         "gamma": 0.9, "n_epochs": 2, "policy_kwargs": {"n_embd": 16, "n_block": 1}}
     # the shipped files: every SMAX map, however registered, gets the SMAC layout of the transformers
-    assert experiment.load_hyperparams("rpmat", "smax_27m_vs_30m")["clip_range_rank"] == 0.05
+    rpmat = experiment.load_hyperparams("rpmat", "smax_27m_vs_30m")
+    assert rpmat["clip_range_rank"] == 0.2 and rpmat["rank_coef"] == 0.1
+    assert rpmat["policy_kwargs"]["score_scale"] == 5.0 and rpmat["policy_kwargs"]["n_roles"] == 4  # merged
     assert experiment.load_hyperparams("mat", "smax_27m_vs_30m")["batch_size"] == 800
 
 
