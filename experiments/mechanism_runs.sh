@@ -2,8 +2,8 @@
 # The runs that compare settings of RPMAT's order and role mechanism, and the SMAX runs, behind
 # docs/results.md ("The order and the roles", "SMAX 2s3z", "SMAX 3s5z_vs_3s6z"). Run folders land in
 # ${LOGS:-logs/mechanism}/<group>/<setting>/<algo>/<env>_<k>/.
-# Usage: bash experiments/mechanism_runs.sh [order_n4|order_n2|order_n2_baselines|smax|smax_scale5|smax_controls|smax_rpmat|smax_hetero|collect]
-#   order_n4, order_n2, order_n2_baselines, smax, smax_scale5, smax_controls, smax_rpmat, smax_hetero: run that group's runs,
+# Usage: bash experiments/mechanism_runs.sh [order_n4|order_n2|order_n2_baselines|smax|smax_scale5|smax_controls|smax_rpmat|smax_hetero|mujoco|collect]
+#   order_n4, order_n2, order_n2_baselines, smax, smax_scale5, smax_controls, smax_rpmat, smax_hetero, mujoco: run that group's runs,
 #   ${JOBS:-2} at a time (one torch thread each).
 #   collect (ONLY="group ..." for some groups): copy the finished runs (evaluations.npz, config.yml,
 #   command.txt, the order and role diagnostics as liveness.csv; no zips) into
@@ -46,6 +46,8 @@ declare -A SETTINGS=(
     # near uniform), with the rank loss on the shared encoder or kept off it (then at weight 1)
     [scale5_clip0.2]="policy_kwargs:dict(score_scale=5.0);clip_range_rank:0.2"
     [sharp]="policy_kwargs:dict(score_scale=5.0, encoder_rank_grad=False);clip_range_rank:0.2;rank_coef:1.0"
+    # rpmat's SMAX section on any env: logits up to 5, rank ratio clipped at 0.2, rank-loss weight 0.1
+    [smax_like]="policy_kwargs:dict(score_scale=5.0);clip_range_rank:0.2;rank_coef:0.1"
 )
 ORDER_N2=(--env order_game --eval-freq 5000 --eval-episodes 32
           --env-kwargs n_agents:2 n_symbols:4 episode_length:4 reveal:first)
@@ -133,6 +135,20 @@ smax_hetero() {  # SMAX 3s5z_vs_3s6z (8 against 9, two unit types: the paper's S
     for seed in $SEEDS; do
         for algo in ${ALGOS:-rpmat mat pmat mappo}; do
             echo "run $group ${SETTING:-default} $algo $seed $steps --env $map --eval-freq 25000 --eval-episodes 32"
+        done
+    done | queue
+}
+
+mujoco() {  # a MaMuJoCo env (ENV, default halfcheetah6x1) at STEPS (default 300k), evaluated every 25k
+    # (5 greedy episodes), one seed of every algorithm (ALGOS, default rpmat) and setting (SETTINGS_RUN,
+    # default "default smax_like") before the next seed; GROUP: the results folder
+    local env=${ENV:-halfcheetah6x1} steps=${STEPS:-300000} group setting
+    group=${GROUP:-${env}_$((steps / 1000))k}
+    for seed in $SEEDS; do
+        for algo in ${ALGOS:-rpmat}; do
+            for setting in ${SETTINGS_RUN:-default smax_like}; do
+                echo "run $group $setting $algo $seed $steps --env $env --eval-freq 25000 --eval-episodes 5"
+            done
         done
     done | queue
 }
