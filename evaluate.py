@@ -96,8 +96,9 @@ def run(args: argparse.Namespace) -> dict:
         except (FileNotFoundError, ImportError) as exc:  # no runs; matplotlib or rliable missing
             raise ExperimentError(str(exc)) from None
         print(result["markdown"])
-        for key in ("report", "curves", "profiles", "scores"):
-            print(f"wrote {result[key]}")
+        for key in ("report", "curves", "profiles", "scores", "liveness"):
+            if result[key] is not None:
+                print(f"wrote {result[key]}")
         return result
     if args.path is None:
         raise ExperimentError("give a run folder or a zip to evaluate, or --report DIR [DIR ...]")

@@ -44,7 +44,7 @@ LOGGER_TAGS = {"order", "roles", "train", "rollout", "eval", "time"}
 RUN_FILES = {"config.yml", "command.txt", "best.yml", "summary.md", "summary.csv", "report.md", "options.json",
              "final_scores.csv", "learning_curves.png", "curves.png", "credit.csv", "credit.json", "credit.png",
              "evaluate.txt", "orders.png", "train.log", "start_points.yml", "NOTE.md", "order_table.md",
-             "performance_profiles.png"}
+             "performance_profiles.png", "liveness.png", "liveness.csv"}
 OPTION = re.compile(r"(?<![\w-])(--?[A-Za-z][\w-]*)")
 
 

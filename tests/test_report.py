@@ -288,3 +288,23 @@ def test_labels_name_settings_of_one_preset_apart(tmp_path):
     assert np.mean(finals["hard"]) - np.mean(finals["soft"]) == pytest.approx(10.0)
     assert {r.algo for r in report.find_runs([tmp_path / "soft"])} == {"rpmat"}  # no label: the algorithm
     assert report.split_label("a/b=c") == (None, Path("a/b=c"))  # a path with "=" in a folder name
+
+
+def test_diagnostics_over_training_average_the_runs_on_their_common_steps(tmp_path):
+    for k, (start, entropy) in enumerate(((0, 0.9), (100, 0.5)), 1):  # run 2 logged from step 100 on
+        run = write_run(tmp_path, "rpmat", "order_game", k, np.zeros((6, 2)))
+        rows = ["time/total_timesteps,order/entropy_share"]
+        rows += [f"{step},{entropy - step / 1000}" for step in range(start, 600, 100)]
+        (run / "liveness.csv").write_text("\n".join(rows) + "\n")
+    write_run(tmp_path, "mat", "order_game", 1, np.zeros((6, 2)))  # logged nothing
+    runs = report.find_runs([tmp_path])
+    curves = report.liveness_curves(runs)
+    assert list(curves) == [("order_game", "rpmat")]
+    steps, mean, count = curves["order_game", "rpmat"]["order/entropy_share"]
+    assert count == 2 and steps.tolist() == [100, 200, 300, 400, 500]  # where both runs logged
+    assert mean == pytest.approx(0.7 - steps / 1000)
+    assert "roles/active" not in curves["order_game", "rpmat"]
+    result = report.build_report([tmp_path], tmp_path / "out", published=False)
+    assert result["liveness"].is_file() and "liveness.png" in result["markdown"]
+    bare = report.build_report([tmp_path / "mat"], tmp_path / "out", published=False)
+    assert bare["liveness"] is None and not (tmp_path / "out" / "liveness.png").exists()

@@ -14,7 +14,8 @@
 * Performance profiles: for each env, the fraction of each algorithm's runs whose final score
   exceeds a threshold, against the threshold, with 95% bands (rliable's score distributions).
 * Order and role diagnostics (:mod:`sb3_rpmat.analysis.liveness`) of the runs that logged them
-  (their ``liveness.csv`` or TensorBoard events): the last 5 logged rollouts of each run.
+  (their ``liveness.csv`` or TensorBoard events): the last 5 logged rollouts of each run, and
+  the same diagnostics over training, averaged over each algorithm's runs (``liveness.png``).
 * Learning curves: the mean evaluation score over runs against env steps, with a bootstrap 95%
   confidence band of that mean, one panel per env; where papers published curves for the env
   (:mod:`sb3_rpmat.analysis.published`), their points up to the runs' last step are drawn beside them (grey)
@@ -321,6 +322,93 @@ def liveness_table(runs: Sequence[Run], last: int = LAST_N) -> str:
     return "\n".join(lines)
 
 
+#: the diagnostics :func:`plot_liveness` draws over training, with their axis labels
+LIVENESS_PLOTTED = {
+    "order/entropy_share": "order entropy / log n!",
+    "order/first_prob": "P(first agent)",
+    "roles/usage_entropy_share": "role usage entropy / log d",
+    "roles/active": "roles ≥ 5% of agent-steps",
+}
+
+
+def liveness_curves(runs: Sequence[Run], tags: Iterable[str] = LIVENESS_PLOTTED
+                    ) -> dict[tuple[str, str], dict[str, tuple[np.ndarray, np.ndarray, int]]]:
+    """Each (env, algorithm)'s logged diagnostics over training, averaged over its runs.
+
+    A run's series is interpolated onto the steps of the group's first run that carries the tag,
+    within the range every such run covers (the runs of one setting log at the same steps).
+
+    :return: ``{(env, algo): {tag: (steps, mean over runs, number of runs)}}``; groups and tags
+        that no run logged are left out
+    """
+    groups: dict[tuple[str, str], list[dict[str, np.ndarray]]] = {}
+    for run in runs:
+        series = liveness.read_liveness(run.path)
+        if series:
+            groups.setdefault((run.env, run.algo), []).append(series)
+    curves: dict[tuple[str, str], dict[str, tuple[np.ndarray, np.ndarray, int]]] = {}
+    for key, members in sorted(groups.items()):
+        for tag in tags:
+            have = [m[tag] for m in members if tag in m and len(m[tag])]
+            if not have:
+                continue
+            low, high = max(h[0, 0] for h in have), min(h[-1, 0] for h in have)
+            grid = have[0][:, 0][(have[0][:, 0] >= low) & (have[0][:, 0] <= high)]
+            if not len(grid):
+                continue
+            mean = np.mean([np.interp(grid, h[:, 0], h[:, 1]) for h in have], axis=0)
+            curves.setdefault(key, {})[tag] = (grid, mean, len(have))
+    return curves
+
+
+def plot_liveness(runs: Sequence[Run], path: str | Path) -> Path | None:
+    """Whether the order and the roles stayed alive over training: one row of panels per
+    diagnostic of :data:`LIVENESS_PLOTTED`, one column per env, a line per algorithm (the mean of its
+    runs, :func:`liveness_curves`), the uniform order's and one role's levels dotted.
+
+    :return: the figure written, or ``None`` when no run logged diagnostics (nothing is written)
+    """
+    curves = liveness_curves(runs)
+    if not curves:
+        return None
+    try:
+        from matplotlib.figure import Figure
+    except ImportError:
+        raise ImportError("the diagnostics plot needs matplotlib: pip install -e .[plots]") from None
+    from matplotlib.lines import Line2D
+    from matplotlib.ticker import FuncFormatter, MaxNLocator
+    env_names = sorted({env for env, _ in curves})
+    tags = list(LIVENESS_PLOTTED)
+    fig = Figure(figsize=(5.5 * len(env_names), 2.6 * len(tags)))
+    axes = fig.subplots(len(tags), len(env_names), squeeze=False, sharex="col")
+    for col, env in enumerate(env_names):
+        algos = [algo for group_env, algo in curves if group_env == env]
+        color = {algo: f"C{k % 10}" for k, algo in enumerate(algos)}  # one colour per algorithm in every panel
+        for row, tag in enumerate(tags):
+            ax = axes[row, col]
+            for algo in algos:
+                if tag in curves[env, algo]:
+                    grid, mean, _ = curves[env, algo][tag]
+                    ax.plot(grid, mean, color=color[algo])
+            if tag in ("order/entropy_share", "roles/usage_entropy_share"):
+                ax.axhline(1.0, color="0.5", linestyle=":", linewidth=1)  # uniform orders / every role equally
+            if row == 0:
+                ax.set_title(env)
+            if col == 0:
+                ax.set_ylabel(LIVENESS_PLOTTED[tag], fontsize=9)
+            ax.grid(alpha=0.3)
+            ax.xaxis.set_major_locator(MaxNLocator(6))
+            ax.xaxis.set_major_formatter(FuncFormatter(steps_label))
+            if row == 0:
+                runs_of = {a: max(count for _, _, count in curves[env, a].values()) for a in algos}
+                ax.legend(handles=[Line2D([], [], color=color[a], label=f"{a} ({runs_of[a]})") for a in algos],
+                          fontsize=8)
+        axes[-1, col].set_xlabel("env steps")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return Path(path)
+
+
 def _published(runs: Sequence[Run], env: str, metric: str) -> list[published_curves.Curve]:
     """The published curves of ``env`` up to the last step its runs reached (returns only)."""
     steps = [float(r.timesteps[-1]) for r in runs if r.env == env]
@@ -427,16 +515,16 @@ def plot_profiles(runs: Sequence[Run], path: str | Path, last: int = LAST_N, n_b
 
 def build_report(paths: Iterable[str | Path], out_dir: str | Path, last: int = LAST_N, min_runs_iqm: int = 3,
                  seed: int = 0, metric: str = "return", published: bool = True,
-                 reference: str = "rpmat") -> dict[str, Path | str | list]:
-    """Write ``report.md``, ``learning_curves.png``, ``performance_profiles.png`` and ``final_scores.csv``
-    into ``out_dir``.
+                 reference: str = "rpmat") -> dict[str, Path | str | list | None]:
+    """Write ``report.md``, ``learning_curves.png``, ``performance_profiles.png``, ``final_scores.csv``
+    and, where runs logged order and role diagnostics, ``liveness.png`` into ``out_dir``.
 
     :param paths: run folders, or folders above them (``logs/``, ``logs/<algo>``)
     :param metric: ``"return"`` or ``"success"`` (win / score rate)
     :param published: draw and list the papers' curves for the envs that have them
     :param reference: the algorithm whose probability of improvement over the others is listed
     :return: ``{"markdown": text, "rows": rows, "improvements": list, "report": path, "curves": path,
-        "profiles": path, "scores": path}``
+        "profiles": path, "scores": path, "liveness": path or None}``
     """
     runs = find_runs(paths, metric)
     out = Path(out_dir)
@@ -457,11 +545,15 @@ def build_report(paths: Iterable[str | Path], out_dir: str | Path, last: int = L
     others = published_table(runs, metric) if published else ""
     better_text = improvement_table(better, last)
     alive = liveness_table(runs, last)
+    alive_plot = plot_liveness(runs, out / "liveness.png")
+    if alive_plot is None:
+        (out / "liveness.png").unlink(missing_ok=True)  # from an earlier report of other runs
     text = "\n".join(["# Comparison report", "", markdown_table(rows, last, metric), "",
                       *([better_text, ""] if better_text else []), *([alive, ""] if alive else []),
                       *([others, ""] if others else []),
-                      f"![learning curves]({curves.name})", "", f"![performance profiles]({profiles.name})", ""])
+                      f"![learning curves]({curves.name})", "", f"![performance profiles]({profiles.name})", "",
+                      *([f"![order and role diagnostics]({alive_plot.name})", ""] if alive_plot else [])])
     report = out / "report.md"
     report.write_text(text)
     return {"markdown": text, "rows": rows, "improvements": better, "report": report, "curves": curves,
-            "profiles": profiles, "scores": scores}
+            "profiles": profiles, "scores": scores, "liveness": alive_plot}
