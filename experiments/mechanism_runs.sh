@@ -2,8 +2,8 @@
 # The runs that compare settings of RPMAT's order and role mechanism, and the SMAX runs, behind
 # docs/results.md ("The order and the roles", "SMAX 2s3z", "SMAX 3s5z_vs_3s6z"). Run folders land in
 # ${LOGS:-logs/mechanism}/<group>/<setting>/<algo>/<env>_<k>/.
-# Usage: bash experiments/mechanism_runs.sh [order_n4|order_n2|order_n2_baselines|smax|smax_scale5|smax_controls|smax_rpmat|smax_hetero|mujoco|collect]
-#   order_n4, order_n2, order_n2_baselines, smax, smax_scale5, smax_controls, smax_rpmat, smax_hetero, mujoco: run that group's runs,
+# Usage: bash experiments/mechanism_runs.sh [order_n4|order_n4_presets|order_n2|order_n2_baselines|smax|smax_scale5|smax_controls|smax_rpmat|smax_hetero|mujoco|collect]
+#   order_n4, order_n4_presets, order_n2, order_n2_baselines, smax, smax_scale5, smax_controls, smax_rpmat, smax_hetero, mujoco: run that group's runs,
 #   ${JOBS:-2} at a time (one torch thread each).
 #   collect (ONLY="group ..." for some groups): copy the finished runs (evaluations.npz, config.yml,
 #   command.txt, the order and role diagnostics as liveness.csv; no zips) into
@@ -76,6 +76,19 @@ order_n4() {  # order game n=4, k=4, T=4, reveal="first", 150k steps
     for seed in $SEEDS; do
         for setting in paper hard hard_logit; do
             echo "run order_first_n4_150k $setting rpmat $seed 150000 \"\${ORDER_N4[@]}\""
+        done
+    done | queue
+}
+
+order_n4_presets() {  # the same game for the presets at their defaults (results/order_first_n4_150k_presets/):
+    # those of ALGOS (default: rpmat pmat) for every seed, then those of LATER (default: rpmat_random
+    # rpmat_fix mat) for every seed
+    local algos algo seed
+    for algos in "${ALGOS:-rpmat pmat}" "${LATER-rpmat_random rpmat_fix mat}"; do
+        for seed in $SEEDS; do
+            for algo in $algos; do
+                echo "run order_first_n4_150k_presets default $algo $seed 150000 \"\${ORDER_N4[@]}\""
+            done
         done
     done | queue
 }
@@ -155,7 +168,7 @@ mujoco() {  # a MaMuJoCo env (ENV, default halfcheetah6x1) at STEPS (default 300
 
 collect() {
     local group run setting algo seed out labels metric label dir reference runs
-    for group in ${ONLY:-order_first_n4_150k order_first_n2_40k smax_2s3z smax_3s5z_vs_3s6z_1000k}; do
+    for group in ${ONLY:-order_first_n4_150k order_first_n4_150k_presets order_first_n2_40k smax_2s3z smax_3s5z_vs_3s6z_1000k halfcheetah6x1_300k}; do
         [ -d "$LOGS/$group" ] || continue
         labels=()
         # finished runs only (experiment.is_finished): a run still going has a partial evaluations.npz
