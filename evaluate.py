@@ -2,6 +2,7 @@
 
     python evaluate.py logs/rpmat/ant8x1_1                      # 32 deterministic episodes of the final model
     python evaluate.py logs/rpmat/ant8x1_1 --best --stochastic -n 10
+    python evaluate.py logs/rpmat/ant8x1_1 --sample order roles   # greedy actions, sampled order and roles
     python evaluate.py logs/rpmat/order_game_1 --orders         # who acts first; leader-first rate
     python evaluate.py logs/rpmat/order_game_1 --credit --out study/   # RGCA scores vs marginal contributions (Fig. 4)
     python evaluate.py logs/rpmat/ant8x1_1 --video ant.mp4      # headless: MUJOCO_GL=egl (the default on Linux)
@@ -27,6 +28,7 @@ from envs.order_game import expected_rewards
 from sb3_rpmat import experiment
 from sb3_rpmat.analysis import credit, credit_report, orders, report
 from sb3_rpmat.experiment import ExperimentError
+from sb3_rpmat.policies import GREEDY_SAMPLED
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -36,6 +38,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     arg("-n", "--n-episodes", type=int, default=32, help="evaluation episodes (the paper: 32)")
     arg("--stochastic", dest="deterministic", action="store_false",
         help="sample actions and order from the policy (default: greedy, the paper's evaluation)")
+    arg("--sample", nargs="+", choices=GREEDY_SAMPLED, default=None, metavar="PART",
+        help="with greedy actions, keep these parts of a learned-order policy sampled: order, roles "
+             "(RPMATPolicy's sample_when_greedy; default: the model's own, everything greedy unless trained so)")
     replaced(parser, "--no-deterministic", "use --stochastic")
     replaced(parser, "--deterministic", "greedy actions are the default; drop it (--stochastic samples)")
     which = parser.add_mutually_exclusive_group()
@@ -107,6 +112,11 @@ def run(args: argparse.Namespace) -> dict:
     th.set_num_threads(1)
     run = experiment.load_run(args.path, args.which, args.env, experiment.parse_pairs(args.env_kwargs, "--env-kwargs"),
                               args.device)
+    if args.sample is not None:
+        if not hasattr(run.model.policy, "set_sample_when_greedy"):
+            raise ExperimentError(f"--sample needs a transformer preset's policy; {run.checkpoint} holds a "
+                                  f"{type(run.model.policy).__name__}")
+        run.model.policy.set_sample_when_greedy(args.sample)
     venv = run.make_env(args.n_envs, args.seed)
     print(f"{run.checkpoint} ({run.algo or type(run.model.policy).__name__}) on {run.env}"
           + (f" {run.env_kwargs}" if run.env_kwargs else "")
@@ -117,6 +127,9 @@ def run(args: argparse.Namespace) -> dict:
     result = experiment.evaluate(run.model, venv, args.n_episodes, args.deterministic, progress=args.progress)
     returns, lengths = result["returns"], result["lengths"]
     mode = "deterministic" if args.deterministic else "stochastic"
+    sampled = getattr(run.model.policy, "sample_when_greedy", ())
+    if args.deterministic and sampled:
+        mode += f" (sampled: {', '.join(sampled)})"
     print(f"{len(returns)} {mode} episodes: return {returns.mean():.3f} +/- {returns.std():.3f}, "
           f"length {lengths.mean():.1f} +/- {lengths.std():.1f}")
     for key, values in result["metrics"].items():

@@ -40,6 +40,8 @@ from sb3_rpmat.role_memory import RoleBatch, RoleMemory, memory_type
 
 ORDER_MODES = ("learned", "fixed", "random")
 ROLE_MODES = ("learned", "agent_id", "random", "none")
+#: what ``RPMATPolicy(sample_when_greedy=...)`` may keep sampled while the actions are greedy
+GREEDY_SAMPLED = ("order", "roles")
 TensorDict = dict[str, th.Tensor]
 
 
@@ -103,6 +105,12 @@ class RPMATPolicy(ActorCriticPolicy):
         ``"soft"``: Gumbel-Softmax samples (Eq 5) in training, the noise-free softmax when acting
         greedily; ``"hard"``: one-hot samples with the soft gradient (straight-through) in
         training, the one-hot ``argmax`` when acting greedily
+    :param sample_when_greedy: what stays sampled when acting greedily (``deterministic=True``), a
+        subset of ``("order", "roles")``: the Plackett-Luce order, the Gumbel-Softmax (or hard)
+        roles. Actions stay the greedy ones. ``()`` (default): everything greedy. Greedy orders and
+        noise-free roles are inputs training may rarely see (``order/greedy_share``); keeping them
+        sampled evaluates the policy on the inputs it was trained on. :meth:`set_sample_when_greedy`
+        changes it on a loaded model.
     :param encoder_rank_grad: ``True``: the scores see the encoder's ``o_hat`` as it is, so the rank
         loss (Eq 13) also trains the shared encoder, the value head's and the decoder's input;
         ``False``: they see ``o_hat`` detached, so the rank loss trains only what makes the scores
@@ -144,6 +152,7 @@ class RPMATPolicy(ActorCriticPolicy):
         score_form: str = "paper",
         role_assign: str = "soft",
         encoder_rank_grad: bool = True,
+        sample_when_greedy: tuple[str, ...] | list[str] = (),
         log_std_init: float = -1.0,
         std_bound: float | None = None,
         init: str = "mat",
@@ -186,6 +195,7 @@ class RPMATPolicy(ActorCriticPolicy):
         self.gumbel_tau, self.score_scale = gumbel_tau, score_scale
         self.score_form, self.role_assign = score_form, role_assign
         self.encoder_rank_grad = bool(encoder_rank_grad)
+        self.set_sample_when_greedy(sample_when_greedy)
         super().__init__(
             observation_space,
             action_space,
@@ -249,10 +259,19 @@ class RPMATPolicy(ActorCriticPolicy):
             roles=self.role_mode, n_roles=self.n_roles, role_hidden=self.role_hidden,
             history_len=self.history_len, role_memory=self.role_memory, gumbel_tau=self.gumbel_tau,
             score_scale=self.score_scale, score_form=self.score_form, role_assign=self.role_assign,
-            encoder_rank_grad=self.encoder_rank_grad,
+            encoder_rank_grad=self.encoder_rank_grad, sample_when_greedy=self.sample_when_greedy,
             init=self.init, std_bound=self.std_bound,
         )
         return data
+
+    def set_sample_when_greedy(self, parts: tuple[str, ...] | list[str]) -> None:
+        """What stays sampled when acting greedily: a subset of :data:`GREEDY_SAMPLED` (``()``: nothing)."""
+        if isinstance(parts, str):
+            parts = (parts,)
+        unknown = sorted(set(parts) - set(GREEDY_SAMPLED))
+        if unknown:
+            raise ValueError(f"sample_when_greedy takes parts of {GREEDY_SAMPLED}, got {', '.join(map(repr, unknown))}")
+        self.sample_when_greedy = tuple(part for part in GREEDY_SAMPLED if part in parts)
 
     # role memory (sb3_rpmat.role_memory) -----------------------------------------------------
     def advance_memory(
@@ -337,20 +356,23 @@ class RPMATPolicy(ActorCriticPolicy):
         :param memory: what :meth:`advance_memory` returned for ``obs`` (``None``: the role encoder
             sees the current observation only)
         :param deterministic: greedy order (MAT-Random keeps its random order), noise-free roles (RPMAT-Random keeps
-            its random one-hot roles), mean / argmax actions: the ablations act greedily as they were trained
+            its random one-hot roles), mean / argmax actions: the ablations act greedily as they were trained;
+            the parts named in ``sample_when_greedy`` stay sampled
         """
         with native_kernels():  # rollout-sized tensors: see sb3_rpmat.common.kernels
             return self._act(obs, memory, deterministic)
 
     def _act(self, obs: TensorDict, memory: RoleMemory | None, deterministic: bool) -> ActOutput:
-        o_hat, values, g, _, role_noise, scores = self._encode(obs, memory, None, not deterministic)
+        sample_roles = not deterministic or "roles" in self.sample_when_greedy
+        o_hat, values, g, _, role_noise, scores = self._encode(obs, memory, None, sample_roles)
         batch = o_hat.shape[0]
         dist = self._order_distribution(scores, batch, o_hat)
         if dist is None:
             order = self._fixed_order(batch, o_hat.device)
             order_log_prob = o_hat.new_zeros(batch)
         else:  # MAT-Random's order stays random when actions are greedy: that is the ablation
-            order = dist.get_order(deterministic and self.order_mode != "random")
+            greedy_order = deterministic and self.order_mode != "random" and "order" not in self.sample_when_greedy
+            order = dist.get_order(greedy_order)
             order_log_prob = dist.log_prob(order)
         decoded = self.decoder.generate(o_hat, order, obs["action_mask"], deterministic)
         return ActOutput(

@@ -52,6 +52,12 @@ def test_evaluate_run_folder(runs, capsys):
     assert "6 deterministic episodes: return" in out and "reward per step" in out
 
 
+def test_evaluate_with_a_sampled_order_and_greedy_actions(runs, capsys):
+    result = evaluate.main([str(runs["rpmat"]), "-n", "4", "--sample", "roles", "order"])
+    assert len(result["returns"]) == 4
+    assert "4 deterministic (sampled: order, roles) episodes" in capsys.readouterr().out
+
+
 @pytest.mark.parametrize("flags, checkpoint", [([], "order_game.zip"), (["--best"], "best_model.zip"),
                                                 (["--last-checkpoint"], "rl_model_256_steps.zip")])
 def test_which_checkpoint(runs, flags, checkpoint):
@@ -101,6 +107,7 @@ def _not_a_model(tmp_path: Path) -> Path:
         (lambda runs, tmp: [str(_bad_run_folder(runs["rpmat"], tmp, "nope"))], "unknown algorithm 'nope'"),
         (lambda runs, tmp: [str(tmp)], "no config.yml"),
         (lambda runs, tmp: [str(runs["mappo"]), "--orders"], "no order to report"),
+        (lambda runs, tmp: [str(runs["mappo"]), "--sample", "order"], "--sample needs a transformer preset"),
         (lambda runs, tmp: [str(runs["rpmat"]), "-n", "1", "--video", str(tmp / "v.gif")], "cannot render"),
         (lambda runs, tmp: [], "give a run folder"),
         (lambda runs, tmp: ["--report", str(tmp)], "no evaluations.npz"),

@@ -154,6 +154,40 @@ def test_acting_greedily_with_hard_roles_feeds_rgca_one_hots():
         assert th.equal(roles.sum(-1), th.ones(roles.shape[:2])) and set(roles.unique().tolist()) <= {0.0, 1.0}
 
 
+@pytest.mark.parametrize("env_kind", ["discrete", "continuous"])
+def test_greedy_acting_keeps_the_named_parts_sampled_and_the_actions_greedy(env_kind, monkeypatch):
+    model = _small(env_kind=env_kind, policy_kwargs=dict(score_scale=0.1))  # near-uniform orders
+    model.learn(32)
+    policy = model.policy
+    obs = {k: th.as_tensor(v[:1]).expand(16, *v.shape[1:]) for k, v in model.rollout_buffer.observations.items()}
+    decoded = []
+    generate = policy.decoder.generate
+    monkeypatch.setattr(policy.decoder, "generate", lambda *a, **k: decoded.append(a[3]) or generate(*a, **k))
+
+    def distinct(parts: tuple[str, ...]) -> tuple[int, int]:  # distinct orders, distinct role vectors in 16 copies
+        policy.set_sample_when_greedy(parts)
+        th.manual_seed(0)
+        out = policy.act(obs, deterministic=True)
+        return len({tuple(o) for o in out.order.tolist()}), len({tuple(g.flatten().tolist()) for g in out.roles})
+
+    assert distinct(()) == (1, 1)
+    orders, roles = distinct(("order",))
+    assert orders > 1 and roles == 1
+    orders, roles = distinct(("roles",))
+    assert roles > 1
+    assert distinct(("roles", "order"))[0] > 1
+    assert decoded == [True] * 4  # the actions stay greedy throughout
+    with pytest.raises(ValueError, match="sample_when_greedy takes parts of"):
+        policy.set_sample_when_greedy(("actions",))
+
+
+def test_sample_when_greedy_is_saved_with_the_model(tmp_path):
+    model = _small(policy_kwargs=dict(sample_when_greedy=["roles", "order"]))
+    assert model.policy.sample_when_greedy == ("order", "roles")  # in GREEDY_SAMPLED's order
+    model.save(tmp_path / "model.zip")
+    assert PPO.load(tmp_path / "model.zip", device="cpu").policy.sample_when_greedy == ("order", "roles")
+
+
 def test_new_options_round_trip_through_save_and_load(tmp_path):
     policy_kwargs = dict(score_form="logit", score_scale=2.5, role_assign="hard", encoder_rank_grad=False)
     model = _small(policy_kwargs=policy_kwargs, distinct_form="uniformity", balance_coef=0.3, clip_range_rank=0.15)
