@@ -18,7 +18,9 @@ default:
 #   2s3z at 300k: 0.979 +- 0.016 against 0.981 +- 0.018, orders at 0.89 of log 5! against 1.00;
 #   3s5z_vs_3s6z at 1M: 0.806 +- 0.168 (0.569, 0.919, 0.931) against 0.844 +- 0.031 (0.800, 0.869,
 #   0.863), 0.8 first reached at 637k in 2 of 3 seeds against 808k in 3 of 3, orders at 0.86 of
-#   log 8! against 0.99. MaMuJoCo and the order game keep weight 1 and clip 0.2 (not measured).
+#   log 8! against 0.99. MaMuJoCo and the order game keep weight 1, logits up to 1 (the order game:
+#   5, transformer.yml) and clip 0.2: on HalfCheetah 6x1 at 300k (seeds 0-2, results/halfcheetah6x1_300k/)
+#   this section's settings gave 347 +- 117 against 445 +- 53 with those.
 "smax_*":
   rank_coef: 0.1
   clip_range_rank: 0.2
