@@ -295,15 +295,25 @@ LIVENESS_COLUMNS = {
 }
 
 
-def liveness_table(runs: Sequence[Run], last: int = LAST_N) -> str:
-    """Whether the order and the roles were alive in training: per (env, algorithm) whose runs
-    logged diagnostics, the mean over runs of each diagnostic's last ``last`` logged rollouts
-    ("" when no run has any)."""
-    groups: dict[tuple[str, str], list[dict[str, np.ndarray]]] = {}
+LivenessGroups = dict[tuple[str, str], list[dict[str, np.ndarray]]]
+
+
+def liveness_groups(runs: Sequence[Run]) -> LivenessGroups:
+    """Each (env, algorithm)'s runs' logged diagnostics (:func:`sb3_rpmat.analysis.liveness.read_liveness`),
+    the runs that logged none left out."""
+    groups: LivenessGroups = {}
     for run in runs:
         series = liveness.read_liveness(run.path)
         if series:
             groups.setdefault((run.env, run.algo), []).append(series)
+    return groups
+
+
+def liveness_table(runs: Sequence[Run], last: int = LAST_N, groups: LivenessGroups | None = None) -> str:
+    """Whether the order and the roles were alive in training: per (env, algorithm) whose runs
+    logged diagnostics, the mean over runs of each diagnostic's last ``last`` logged rollouts
+    ("" when no run has any). ``groups``: :func:`liveness_groups` of ``runs``, if already read."""
+    groups = liveness_groups(runs) if groups is None else groups
     if not groups:
         return ""
     lines = ["| env | algorithm | runs | " + " | ".join(LIVENESS_COLUMNS.values()) + " |",
@@ -331,21 +341,18 @@ LIVENESS_PLOTTED = {
 }
 
 
-def liveness_curves(runs: Sequence[Run], tags: Iterable[str] = LIVENESS_PLOTTED
+def liveness_curves(runs: Sequence[Run], tags: Iterable[str] = LIVENESS_PLOTTED, groups: LivenessGroups | None = None
                     ) -> dict[tuple[str, str], dict[str, tuple[np.ndarray, np.ndarray, int]]]:
     """Each (env, algorithm)'s logged diagnostics over training, averaged over its runs.
 
     A run's series is interpolated onto the steps of the group's first run that carries the tag,
     within the range every such run covers (the runs of one setting log at the same steps).
+    ``groups``: :func:`liveness_groups` of ``runs``, if already read.
 
     :return: ``{(env, algo): {tag: (steps, mean over runs, number of runs)}}``; groups and tags
         that no run logged are left out
     """
-    groups: dict[tuple[str, str], list[dict[str, np.ndarray]]] = {}
-    for run in runs:
-        series = liveness.read_liveness(run.path)
-        if series:
-            groups.setdefault((run.env, run.algo), []).append(series)
+    groups = liveness_groups(runs) if groups is None else groups
     curves: dict[tuple[str, str], dict[str, tuple[np.ndarray, np.ndarray, int]]] = {}
     for key, members in sorted(groups.items()):
         for tag in tags:
@@ -361,14 +368,14 @@ def liveness_curves(runs: Sequence[Run], tags: Iterable[str] = LIVENESS_PLOTTED
     return curves
 
 
-def plot_liveness(runs: Sequence[Run], path: str | Path) -> Path | None:
+def plot_liveness(runs: Sequence[Run], path: str | Path, groups: LivenessGroups | None = None) -> Path | None:
     """Whether the order and the roles stayed alive over training: one row of panels per
     diagnostic of :data:`LIVENESS_PLOTTED`, one column per env, a line per algorithm (the mean of its
-    runs, :func:`liveness_curves`), the uniform order's and one role's levels dotted.
+    runs, :func:`liveness_curves`), the entropy shares' uniform level (1) dotted.
 
     :return: the figure written, or ``None`` when no run logged diagnostics (nothing is written)
     """
-    curves = liveness_curves(runs)
+    curves = liveness_curves(runs, groups=groups)
     if not curves:
         return None
     try:
@@ -544,8 +551,9 @@ def build_report(paths: Iterable[str | Path], out_dir: str | Path, last: int = L
                              f"{run.final(last):.6g}", "" if reached is None else reached])
     others = published_table(runs, metric) if published else ""
     better_text = improvement_table(better, last)
-    alive = liveness_table(runs, last)
-    alive_plot = plot_liveness(runs, out / "liveness.png")
+    groups = liveness_groups(runs)  # each run's diagnostics, read once for the table and the plot
+    alive = liveness_table(runs, last, groups)
+    alive_plot = plot_liveness(runs, out / "liveness.png", groups)
     if alive_plot is None:
         (out / "liveness.png").unlink(missing_ok=True)  # from an earlier report of other runs
     text = "\n".join(["# Comparison report", "", markdown_table(rows, last, metric), "",
