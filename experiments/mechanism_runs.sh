@@ -152,15 +152,15 @@ smax_hetero() {  # SMAX 3s5z_vs_3s6z (8 against 9, two unit types: the paper's S
     done | queue
 }
 
-mujoco() {  # a MaMuJoCo env (ENV, default halfcheetah6x1) at STEPS (default 300k), evaluated every 25k
-    # (5 greedy episodes), one seed of every algorithm (ALGOS, default rpmat) and setting (SETTINGS_RUN,
+mujoco() {  # a MaMuJoCo env (ENV, default halfcheetah6x1) at STEPS (default 300k), evaluated every
+    # EVAL_FREQ steps (default 25k; the paper's protocol at 1M: EVAL_FREQ=50000) with 5 greedy episodes, one seed of every algorithm (ALGOS, default rpmat) and setting (SETTINGS_RUN,
     # default "default smax_like") before the next seed; GROUP: the results folder
-    local env=${ENV:-halfcheetah6x1} steps=${STEPS:-300000} group setting
+    local env=${ENV:-halfcheetah6x1} steps=${STEPS:-300000} every=${EVAL_FREQ:-25000} group setting
     group=${GROUP:-${env}_$((steps / 1000))k}
     for seed in $SEEDS; do
         for algo in ${ALGOS:-rpmat}; do
             for setting in ${SETTINGS_RUN:-default smax_like}; do
-                echo "run $group $setting $algo $seed $steps --env $env --eval-freq 25000 --eval-episodes 5"
+                echo "run $group $setting $algo $seed $steps --env $env --eval-freq $every --eval-episodes 5"
             done
         done
     done | queue
@@ -168,7 +168,7 @@ mujoco() {  # a MaMuJoCo env (ENV, default halfcheetah6x1) at STEPS (default 300
 
 collect() {
     local group run setting algo seed out labels metric label dir reference runs
-    for group in ${ONLY:-order_first_n4_150k order_first_n4_150k_presets order_first_n2_40k smax_2s3z smax_3s5z_vs_3s6z_1000k halfcheetah6x1_300k}; do
+    for group in ${ONLY:-order_first_n4_150k order_first_n4_150k_presets order_first_n2_40k smax_2s3z smax_3s5z_vs_3s6z_1000k halfcheetah6x1_300k halfcheetah6x1_1000k}; do
         [ -d "$LOGS/$group" ] || continue
         labels=()
         # finished runs only (experiment.is_finished): a run still going has a partial evaluations.npz
