@@ -309,6 +309,23 @@ def test_untrained_role_history_does_not_order_by_the_leader_yet(algo, seed):
     assert orders.order_follows_the_leader(model, GAME["n_agents"], 4) <= 0.25
 
 
+def test_random_roles_do_not_count_as_following_the_leader(monkeypatch):
+    """rpmat_random draws its roles afresh at every call, and here the order is set by role 0 alone,
+    so two calls order the agents differently whatever the history. The probe acts both histories
+    from one random state: it must read 0 (the history plays no part), and leave the caller's torch
+    stream where it was."""
+    model = make_model("rpmat_random", _order_env(reveal="first"), n_steps=8, batch_size=8, seed=0)
+    monkeypatch.setattr(model.policy.scorer, "forward", lambda roles, o_hat: roles[..., 0])
+    obs = {key: th.as_tensor(value) for key, value in model.env.reset().items()}
+    draws = {tuple(model.policy.act(obs, None, deterministic=True).order[0].tolist()) for _ in range(20)}
+    assert len(draws) > 1  # the roles, and so the order, do change from call to call
+    th.manual_seed(5)
+    expected = th.rand(3)
+    th.manual_seed(5)
+    assert orders.order_follows_the_leader(model, GAME["n_agents"], 4) == 0.0
+    assert th.equal(th.rand(3), expected)
+
+
 def test_order_follows_the_leader_when_roles_read_the_first_step(monkeypatch):
     """A role encoder that reads the step-0 leader flag, and scores = role 0: the order must follow it."""
     model = make_model("rpmat_window", _order_env(reveal="first"), n_steps=8, batch_size=8, seed=3)

@@ -140,7 +140,9 @@ def order_follows_the_leader(model: BaseAlgorithm, n_agents: int, n_symbols: int
     (the decoder sees nothing else of the past); PMAT and MAT cannot (their order ignores history).
     Observations are built in the order game's layout (one-hot symbol, leader flag, one-hot id);
     agent 0 leading is compared with agent 1 leading, over all symbol combinations of agents 0
-    and 1 (the others, if any, see symbol 0).
+    and 1 (the others, if any, see symbol 0). Both histories act from the same torch random state,
+    so a policy whose order draws random numbers (``rpmat_random``'s roles, a policy sampling its
+    order or roles when greedy) differs only where the history moves it, not by its draws.
     """
     policy: Any = model.policy
     k, n = n_symbols, n_agents
@@ -165,7 +167,9 @@ def order_follows_the_leader(model: BaseAlgorithm, n_agents: int, n_symbols: int
                 first, now = obs(first_symbols, leader), obs((a, b) + (0,) * (n - 2), None)
                 memory = policy.advance_memory(None, first["obs"], th.ones(1, dtype=th.bool))
                 memory = policy.advance_memory(memory, now["obs"], th.zeros(1, dtype=th.bool))
-                orders.append(policy.act(now, memory, deterministic=True).order[0].tolist())
+                with th.random.fork_rng(devices=[]):  # the same draws for both leaders; the caller's
+                    th.manual_seed(seed * k * k + a * k + b)  # stream is left as it was
+                    orders.append(policy.act(now, memory, deterministic=True).order[0].tolist())
             differ += int(orders[0] != orders[1])
             total += 1
     return differ / total
