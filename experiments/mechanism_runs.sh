@@ -48,6 +48,9 @@ declare -A SETTINGS=(
     [sharp]="policy_kwargs:dict(score_scale=5.0, encoder_rank_grad=False);clip_range_rank:0.2;rank_coef:1.0"
     # rpmat's SMAX section on any env: logits up to 5, rank ratio clipped at 0.2, rank-loss weight 0.1
     [smax_like]="policy_kwargs:dict(score_scale=5.0);clip_range_rank:0.2;rank_coef:0.1"
+    # MAT's MA-MuJoCo settings for mat, which has a tuned halfcheetah6x1 section: more seeds of the
+    # mat runs of results/halfcheetah/, labelled `mat` as those are
+    [mat_mujoco]="learning_rate:5.0e-5;clip_range:0.05;n_epochs:10;ent_coef:0.001;batch_size:100"
 )
 ORDER_N2=(--env order_game --eval-freq 5000 --eval-episodes 32
           --env-kwargs n_agents:2 n_symbols:4 episode_length:4 reveal:first)
@@ -153,8 +156,9 @@ smax_hetero() {  # SMAX 3s5z_vs_3s6z (8 against 9, two unit types: the paper's S
 }
 
 mujoco() {  # a MaMuJoCo env (ENV, default halfcheetah6x1) at STEPS (default 300k), evaluated every
-    # EVAL_FREQ steps (default 25k; the paper's protocol at 1M: EVAL_FREQ=50000) with 5 greedy episodes, one seed of every algorithm (ALGOS, default rpmat) and setting (SETTINGS_RUN,
-    # default "default smax_like") before the next seed; GROUP: the results folder
+    # EVAL_FREQ steps (default 25k; the paper's protocol at 1M: EVAL_FREQ=50000) with 5 greedy
+    # episodes, one seed of every algorithm (ALGOS, default rpmat) and setting (SETTINGS_RUN, default
+    # "default smax_like") before the next seed; GROUP: the results folder
     local env=${ENV:-halfcheetah6x1} steps=${STEPS:-300000} every=${EVAL_FREQ:-25000} group setting
     group=${GROUP:-${env}_$((steps / 1000))k}
     for seed in $SEEDS; do
@@ -180,7 +184,7 @@ print("\n".join(d for d in sys.argv[1:] if is_finished(d)))' "$LOGS/$group"/*/*/
             algo=$(basename "$(dirname "$run")")
             seed=$(sed -n 's/^seed: //p' "$run/config.yml")
             label=$algo
-            [ "$setting" = default ] || label=${algo}_$setting
+            case $setting in default | mat_mujoco) ;; *) label=${algo}_$setting ;; esac
             out=results/$group/seeds/$label/${algo}_s$seed
             mkdir -p "$out"
             cp "$run/evaluations.npz" "$run/config.yml" "$out/"
