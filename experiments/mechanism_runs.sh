@@ -33,6 +33,7 @@ declare -A SETTINGS=(
     # ablations of rpmat's parts, over its defaults
     [norank]="rank_coef:0.0"  # no rank loss: the scorer keeps its initial, near-uniform orders
     [noroles]="distinct_coef:0.0;consist_coef:0.0;balance_coef:0.0"  # no role losses (Eq 6-7, balance)
+    [balanceonly]="distinct_coef:0.0;consist_coef:0.0"  # only the usage-balance term keeps the roles apart
     # SMAX update layouts for the transformer presets (default: 5 epochs of one 3,200-sample minibatch)
     [epochs15]="n_epochs:15"  # the epochs of MAT's train_smac.sh and of PMAT's MMM2 script
     [dense]="n_epochs:10;batch_size:800;clip_range:0.2"  # 40 minibatches per update, as the mappo section's
