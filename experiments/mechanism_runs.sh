@@ -29,6 +29,7 @@ declare -A SETTINGS=(
     [centred_detach]="policy_kwargs:dict(encoder_rank_grad=False)"  # with the default, centred, rank advantage
     [rank1e-1]="rank_coef:0.1"   # smaller rank-loss weights: at 1 its gradient on the encoder is ~14x the
     [rank1e-2]="rank_coef:0.01"  # policy loss's on SMAX (experiments/rank_gradient.py)
+    [rank1e-4]="rank_coef:0.0001"  # PMAT's rank-loss weight, for rpmat
     [rankclip0.05]="clip_range_rank:0.05"  # the rank ratio clipped as SMAX's actions are (PMAT's choice)
     # ablations of rpmat's parts, over its defaults
     [norank]="rank_coef:0.0"  # no rank loss: the scorer keeps its initial, near-uniform orders
