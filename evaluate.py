@@ -74,6 +74,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="report: leave out the papers' published curves (drawn and listed for ant8x1 and halfcheetah6x1)")
     arg("--reference", default="rpmat", metavar="ALGO",
         help="report: the algorithm whose probability of improvement over each other one is listed per env")
+    arg("--labels", default=None, metavar="CSV",
+        help="report: a CSV of 'label,description' saying what each label runs; the report opens with it")
     arg("--out", default=None, metavar="DIR",
         help="where to write: orders.png and the credit files (default: the run folder, or the zip's folder), "
              "the report's report.md, learning_curves.png, performance_profiles.png, final_scores.csv "
@@ -96,8 +98,13 @@ def run(args: argparse.Namespace) -> dict:
     # 1. comparison report over many run folders
     if args.report:
         try:
+            notes = report.read_label_notes(args.labels) if args.labels else None
+        except (FileNotFoundError, ValueError) as exc:  # no labels file, or a bad one
+            raise ExperimentError(str(exc)) from None
+        try:
             result = report.build_report(args.report, args.out or "report", metric=args.metric,
-                                         published=not args.no_published, reference=args.reference)
+                                         published=not args.no_published, reference=args.reference,
+                                         label_notes=notes)
         except (FileNotFoundError, ImportError) as exc:  # no runs; matplotlib or rliable missing
             raise ExperimentError(str(exc)) from None
         print(result["markdown"])

@@ -173,8 +173,8 @@ mujoco() {  # a MaMuJoCo env (ENV, default halfcheetah6x1) at STEPS (default 300
 }
 
 collect() {
-    local group run setting algo seed out labels metric label dir reference runs
-    for group in ${ONLY:-order_first_n4_150k order_first_n4_150k_presets order_first_n2_40k smax_2s3z smax_3s5z_vs_3s6z_1000k halfcheetah6x1_300k halfcheetah6x1_1000k ant8x1_1000k}; do
+    local group run setting algo seed out labels metric label dir reference runs notes
+    for group in ${ONLY:-order_first_n4_150k order_first_n4_150k_presets order_first_n2_40k smax_2s3z smax_3s5z_vs_3s6z_1000k smax_3s5z_vs_3s6z_2000k halfcheetah6x1_300k halfcheetah6x1_1000k ant8x1_1000k}; do
         [ -d "$LOGS/$group" ] || continue
         labels=()
         # finished runs only (experiment.is_finished): a run still going has a partial evaluations.npz
@@ -201,8 +201,12 @@ print("\n".join(d for d in sys.argv[1:] if is_finished(d)))' "$LOGS/$group"/*/*/
         case $group in smax_*) metric=success ;; esac
         reference=rpmat  # rpmat's default setting, where its runs carry a setting's label
         [ -d "results/$group/seeds/rpmat_paper" ] && reference=rpmat_paper
+        # these SMAX groups hold rpmat's current SMAX settings under the label of the setting they were run with
+        case $group in smax_2s3z | smax_3s5z_vs_3s6z_1000k) reference=rpmat_scale5_clip0.2 ;; esac
+        notes=()  # results/<group>/labels.csv: what each label runs, the table the report opens with
+        [ -f "results/$group/labels.csv" ] && notes=(--labels "results/$group/labels.csv")
         "$PY" evaluate.py --report "${labels[@]}" --metric "$metric" --reference "$reference" \
-            --out "results/$group" --no-progress
+            "${notes[@]}" --out "results/$group" --no-progress
     done
 }
 

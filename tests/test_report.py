@@ -290,6 +290,36 @@ def test_labels_name_settings_of_one_preset_apart(tmp_path):
     assert report.split_label("a/b=c") == (None, Path("a/b=c"))  # a path with "=" in a folder name
 
 
+def test_labels_file_says_what_each_label_runs(tmp_path, capsys):
+    for label in ("mat", "mat_dense20"):
+        for k in range(2):
+            write_run(tmp_path / label, "mat", "smax_2s3z", k, np.zeros((6, 2)) + k)
+    notes = tmp_path / "labels.csv"
+    notes.write_text('label,description\nmat_dense20,"mat with 4 minibatches, clip 0.2: the preset"\n'
+                     "mat,MAT's SMAC layout\ngone,a label with no runs\n")
+    result = evaluate.main(["--report", f"mat={tmp_path / 'mat'}", f"mat_dense20={tmp_path / 'mat_dense20'}",
+                            "--labels", str(notes), "--out", str(tmp_path / "out"), "--no-published"])
+    text = (tmp_path / "out" / "report.md").read_text()
+    assert text == result["markdown"]
+    assert "| `mat` | 2 | MAT's SMAC layout |" in text
+    assert "| `mat_dense20` | 2 | mat with 4 minibatches, clip 0.2: the preset |" in text  # the quoted comma kept
+    assert "gone" not in text  # only the labels that have runs
+    assert text.index("what it runs") < text.index("final return")  # the labels open the report
+    notes.write_text("label,description\nmat,one\n")
+    partial = report.build_report([f"mat={tmp_path / 'mat'}", f"other={tmp_path / 'mat_dense20'}"], tmp_path / "o2",
+                                  published=False, label_notes=report.read_label_notes(notes))
+    assert "| `other` | 2 | — |" in partial["markdown"]
+    assert "what it runs" not in report.build_report([tmp_path / "mat"], tmp_path / "o3", published=False)["markdown"]
+    for bad, why in (("name,what\nmat,x\n", "first line"), ("label,description\nmat,x\nmat,y\n", "twice"),
+                     ("label,description\nmat\n", "line 2")):
+        notes.write_text(bad)
+        with pytest.raises(ValueError, match=why):
+            report.read_label_notes(notes)
+        with pytest.raises(SystemExit):  # evaluate.py says what is wrong and exits
+            evaluate.main(["--report", str(tmp_path / "mat"), "--labels", str(notes), "--out", str(tmp_path / "o4")])
+        assert why in capsys.readouterr().err
+
+
 def test_diagnostics_over_training_average_the_runs_on_their_common_steps(tmp_path):
     for k, (start, entropy) in enumerate(((0, 0.9), (100, 0.5)), 1):  # run 2 logged from step 100 on
         run = write_run(tmp_path, "rpmat", "order_game", k, np.zeros((6, 2)))

@@ -25,6 +25,10 @@ The score is the evaluation return, or with ``metric="success"`` the success rat
 ``EvalCallback`` saves as ``successes`` (train.py maps SMAX's ``won`` and GRF's ``score`` to it):
 the paper's SMAC win rate and GRF score rate.
 
+A labels file (:func:`read_label_notes`: a CSV of ``label,description``) says what each label
+runs; the report then opens with that table, so that a reader of ``report.md`` alone knows which
+label is a preset's current settings and which an older layout or an ablation.
+
 Runs are found by their ``evaluations.npz`` (written by ``EvalCallback``); the algorithm, env
 and seed come from ``config.yml`` when present, else from the folder names
 ``<algo>/<env>_<k>``.
@@ -128,6 +132,41 @@ def find_runs(paths: Iterable[str | Path], metric: str = "return") -> list[Run]:
     if not found:
         raise FileNotFoundError(f"no evaluations.npz under {', '.join(map(str, paths))}")
     return list(found.values())
+
+
+def read_label_notes(path: str | Path) -> dict[str, str]:
+    """``{label: description}`` from a CSV whose header is ``label,description``.
+
+    :raises ValueError: another header, an empty label or a label given twice
+    """
+    path = Path(path)
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    if not rows or [cell.strip() for cell in rows[0]] != ["label", "description"]:
+        got = ",".join(rows[0]) if rows else "nothing"
+        raise ValueError(f"{path}: the first line must be 'label,description', got {got}")
+    notes: dict[str, str] = {}
+    for line, row in enumerate(rows[1:], start=2):
+        if not any(cell.strip() for cell in row):
+            continue
+        if len(row) != 2 or not row[0].strip():
+            raise ValueError(f"{path}, line {line}: expected a label and a description, got {row}")
+        label = row[0].strip()
+        if label in notes:
+            raise ValueError(f"{path}, line {line}: label {label!r} is given twice")
+        notes[label] = row[1].strip()
+    return notes
+
+
+def label_table(runs: Sequence[Run], notes: dict[str, str]) -> str:
+    """What each of the runs' labels runs (``notes``), one row per label with its number of runs;
+    a label the notes leave out shows ``—``."""
+    counts: dict[str, int] = {}
+    for run in runs:
+        counts[run.algo] = counts.get(run.algo, 0) + 1
+    lines = ["| label | runs | what it runs |", "|---|---|---|"]
+    lines += [f"| `{label}` | {counts[label]} | {notes.get(label, '—')} |" for label in sorted(counts)]
+    return "\n".join(lines)
 
 
 # -------------------------------------------------------------------------------- statistics
@@ -522,7 +561,8 @@ def plot_profiles(runs: Sequence[Run], path: str | Path, last: int = LAST_N, n_b
 
 def build_report(paths: Iterable[str | Path], out_dir: str | Path, last: int = LAST_N, min_runs_iqm: int = 3,
                  seed: int = 0, metric: str = "return", published: bool = True,
-                 reference: str = "rpmat") -> dict[str, Path | str | list | None]:
+                 reference: str = "rpmat", label_notes: dict[str, str] | None = None
+                 ) -> dict[str, Path | str | list | None]:
     """Write ``report.md``, ``learning_curves.png``, ``performance_profiles.png``, ``final_scores.csv``
     and, where runs logged order and role diagnostics, ``liveness.png`` into ``out_dir``.
 
@@ -530,6 +570,7 @@ def build_report(paths: Iterable[str | Path], out_dir: str | Path, last: int = L
     :param metric: ``"return"`` or ``"success"`` (win / score rate)
     :param published: draw and list the papers' curves for the envs that have them
     :param reference: the algorithm whose probability of improvement over the others is listed
+    :param label_notes: ``{label: what it runs}`` (:func:`read_label_notes`): the report opens with them
     :return: ``{"markdown": text, "rows": rows, "improvements": list, "report": path, "curves": path,
         "profiles": path, "scores": path, "liveness": path or None}``
     """
@@ -556,7 +597,8 @@ def build_report(paths: Iterable[str | Path], out_dir: str | Path, last: int = L
     alive_plot = plot_liveness(runs, out / "liveness.png", groups)
     if alive_plot is None:
         (out / "liveness.png").unlink(missing_ok=True)  # from an earlier report of other runs
-    text = "\n".join(["# Comparison report", "", markdown_table(rows, last, metric), "",
+    labels = [label_table(runs, label_notes), ""] if label_notes else []
+    text = "\n".join(["# Comparison report", "", *labels, markdown_table(rows, last, metric), "",
                       *([better_text, ""] if better_text else []), *([alive, ""] if alive else []),
                       *([others, ""] if others else []),
                       f"![learning curves]({curves.name})", "", f"![performance profiles]({profiles.name})", "",
