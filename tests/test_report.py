@@ -153,7 +153,12 @@ def test_steps_to_reach_are_the_first_evaluation_at_the_level(tmp_path):
     assert [r.steps_to(report.REACH) for r in runs] == [30, None]
     (row,) = report.summarize(runs)
     assert row.reach == [30, None] and report.reach_text(row.reach) == "30 (1/2)"
-    assert "steps to 0.8" in report.markdown_table([row], metric="success")
+    assert row.budgets == [50, 50] and report.capped_reach(row.reach, row.budgets) == (40.0, True)
+    assert "| 30 (1/2) | ≥ 40 |" in report.markdown_table([row], metric="success")  # the run that never won: 50
+    assert report.capped_reach_text([30, 10], [50, 50]) == "20"  # every run got there: the plain mean
+    assert report.capped_reach_text([None, 612_000], [1_000_000, 999_680]) == "≥ 806k"
+    with pytest.raises(ValueError, match="one budget per run"):
+        report.capped_reach([30, None], [50])
     assert "steps to" not in report.markdown_table([row], metric="return")
     result = report.build_report([tmp_path], tmp_path / "out", metric="success", published=False)
     rows = list(csv.DictReader(open(result["scores"])))

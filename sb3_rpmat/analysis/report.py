@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import csv
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -203,6 +203,7 @@ class Row:
     short: bool  # some run has fewer than LAST_N evaluations
     scores: list[float]
     reach: list[int | None]  # each run's steps to REACH (Run.steps_to)
+    budgets: list[int] = field(default_factory=list)  # each run's last evaluation step
 
 
 def summarize(runs: Sequence[Run], last: int = LAST_N, min_runs_iqm: int = 3, n_boot: int = 2000,
@@ -223,7 +224,7 @@ def summarize(runs: Sequence[Run], last: int = LAST_N, min_runs_iqm: int = 3, n_
             env, algo, len(scores), (min(last_steps), max(last_steps)),
             float(scores.mean()), float(scores.std()), estimate, ci,
             any(len(r.values) < last for r in members), scores.tolist(),
-            [r.steps_to(REACH) for r in members],
+            [r.steps_to(REACH) for r in members], last_steps,
         ))
     return rows
 
@@ -237,26 +238,45 @@ def reach_text(reach: Sequence[int | None]) -> str:
     return f"{steps_label(steps if steps < 1e3 else round(steps, -3))} ({len(hit)}/{len(reach)})"
 
 
+def capped_reach(reach: Sequence[int | None], budgets: Sequence[int]) -> tuple[float, bool]:
+    """The mean steps to :data:`REACH` over every run, a run that never reached it counting at its
+    last evaluation step (a restricted mean: a lower bound where some run did not reach it).
+
+    :return: ``(mean, some run did not reach it)``
+    """
+    if len(reach) != len(budgets) or not reach:
+        raise ValueError(f"one budget per run: {len(reach)} runs, {len(budgets)} budgets")
+    steps = [budget if hit is None else hit for hit, budget in zip(reach, budgets)]
+    return float(np.mean(steps)), any(hit is None for hit in reach)
+
+
+def capped_reach_text(reach: Sequence[int | None], budgets: Sequence[int]) -> str:
+    """``"758k"``, or ``"≥ 758k"`` where some run never reached :data:`REACH` (:func:`capped_reach`)."""
+    steps, censored = capped_reach(reach, budgets)
+    return ("≥ " if censored else "") + steps_label(steps if steps < 1e3 else round(steps, -3))
+
+
 def markdown_table(rows: Sequence[Row], last: int = LAST_N, metric: str = "return") -> str:
     """The paper-style table: final score mean +/- std over seeds, and IQM [95% CI]; for the success
     rate also the steps until the evaluations first reach :data:`REACH`."""
     name = METRICS[metric]
     timed = metric == "success"
     head = f"| env | algorithm | runs | steps | final {name} (mean ± std) | IQM [95% CI] |"
-    lines = [head + (f" steps to {REACH:g} (runs reaching) |" if timed else ""),
-             "|---|---|---|---|---|---|" + ("---|" if timed else "")]
+    lines = [head + (f" steps to {REACH:g} (runs reaching) | steps to {REACH:g}, all runs |" if timed else ""),
+             "|---|---|---|---|---|---|" + ("---|---|" if timed else "")]
     for r in rows:
         steps = f"{r.steps[0]:,}" if r.steps[0] == r.steps[1] else f"{r.steps[0]:,}–{r.steps[1]:,}"
         iqm_text = "—" if r.iqm is None else f"{r.iqm:.3f} [{r.ci[0]:.3f}, {r.ci[1]:.3f}]"  # type: ignore[index]
         final = f"{r.mean:.3f} ± {r.std:.3f}{' †' if r.short else ''}"
         line = f"| {r.env} | {r.algo} | {r.n_runs} | {steps} | {final} | {iqm_text} |"
-        lines.append(line + (f" {reach_text(r.reach)} |" if timed else ""))
+        lines.append(line + (f" {reach_text(r.reach)} | {capped_reach_text(r.reach, r.budgets)} |" if timed else ""))
     lines += ["", f"Final {name} of a run = mean of its last {last} evaluations; ± is the std over runs (ddof 0). "
               f"IQM = interquartile mean of the runs' last {last} evaluations pooled, with rliable's stratified "
               "bootstrap 95% CI (percentile) over resampled runs (shown from 3 runs)."]
     if timed:
         lines.append(f"Steps to {REACH:g} = env steps of a run's first evaluation at {REACH:g} or more, averaged "
-                     "over the runs that got there.")
+                     "over the runs that got there; all runs: averaged over every run, one that never got there "
+                     "counting at its last evaluation step (≥: a lower bound).")
     if any(r.short for r in rows):
         lines.append(f"† some runs have fewer than {last} evaluations: their final {name} averages all they have.")
     return "\n".join(lines)
