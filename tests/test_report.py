@@ -281,6 +281,36 @@ def test_improvements_use_the_reference_or_its_other_name(tmp_path):
     assert "| spread | rpmat_recurrent | mat | 3 vs 3 | 1.00 [1.00, 1.00] |" in report.improvement_table([better])
 
 
+def test_reaching_sooner_counts_misses_by_the_shorter_budget_as_ties(tmp_path):
+    steps = [10, 20, 30, 40]
+
+    def wins(first):  # 4 evaluations of 4 episodes: all lost, then all won from evaluation `first` on
+        won = np.zeros((4, 4), dtype=bool)
+        if first is not None:
+            won[first:] = True
+        return won
+
+    # rpmat reaches 0.8 at 20, 20 and never; mat at 30, never, never; mappo never, and its runs end at 30,
+    # so against mappo rpmat's miss counts at 30 too: a miss ties a miss whatever the budgets.
+    for algo, firsts, times in (("rpmat", (1, 1, None), steps), ("mat", (2, None, None), steps),
+                                ("mappo", (None, None, None), [10, 20, 30])):
+        for k, first in enumerate(firsts):
+            n = len(times)
+            write_run(tmp_path, algo, "smax_3m", k, np.zeros((n, 4)), timesteps=times, successes=wins(first)[:n])
+    runs = report.find_runs([tmp_path], metric="success")
+    rpmat = [r for r in runs if r.algo == "rpmat"]
+    np.testing.assert_array_equal(report.sooner_scores(rpmat, 40), [-20, -20, -40])
+    np.testing.assert_array_equal(report.sooner_scores(rpmat, 15), [-15, -15, -15])  # past the horizon: a miss
+    found = {i.other: i for i in report.improvements(runs, n_boot=200, timed=True)}
+    # against mat: rpmat sooner in (20 vs 30) x2, (20 vs miss) x4, its miss ties mat's 2 misses and loses to 30
+    assert found["mat"].sooner[0] == pytest.approx((2 + 4 + 2 * 0.5) / 9)
+    assert found["mappo"].sooner[0] == pytest.approx((6 + 3 * 0.5) / 9)
+    assert all(i.sooner is None for i in report.improvements(runs, n_boot=200))
+    table = report.improvement_table(list(found.values()))
+    assert f"| smax_3m | rpmat | mat | 3 vs 3 | {found['mat'].probability:.2f} [" in table
+    assert f"| {found['mat'].sooner[0]:.2f} [" in table and "reaches 0.8 sooner" in table
+
+
 def test_labels_name_settings_of_one_preset_apart(tmp_path):
     for variant, offset in (("soft", 0.0), ("hard", 10.0)):
         for k in range(3):

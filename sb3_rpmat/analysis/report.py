@@ -292,6 +292,19 @@ class Improvement:
     n_runs: tuple[int, int]  # runs of algo, runs of other
     probability: float
     ci: tuple[float, float]
+    #: ``P(a run of algo first reaches REACH sooner than a run of other)`` and its CI, for the success rate
+    sooner: tuple[float, tuple[float, float]] | None = None
+
+
+def sooner_scores(runs: Sequence[Run], horizon: int) -> np.ndarray:
+    """Each run's steps to :data:`REACH`, negated so that sooner is higher, with a run that had not
+    reached it by ``horizon`` (the shorter budget of the two sides compared) counted at ``horizon``:
+    two runs that both missed it tie."""
+    steps = []
+    for run in runs:
+        hit = run.steps_to(REACH)
+        steps.append(horizon if hit is None or hit > horizon else hit)
+    return -np.asarray(steps, dtype=float)
 
 
 def _finals(runs: Sequence[Run], env: str, last: int) -> dict[str, np.ndarray]:
@@ -313,19 +326,29 @@ def reference_name(algos: Iterable[str], reference: str) -> str | None:
 
 
 def improvements(runs: Sequence[Run], reference: str = "rpmat", last: int = LAST_N, min_runs: int = 3,
-                 n_boot: int = 2000, seed: int = 0) -> list[Improvement]:
+                 n_boot: int = 2000, seed: int = 0, timed: bool = False) -> list[Improvement]:
     """``P(reference > other)`` on each env, for every other algorithm with ``min_runs`` runs (as the
-    reference), on the runs' final scores (:func:`sb3_rpmat.analysis.report_stats.improvement`)."""
+    reference), on the runs' final scores (:func:`sb3_rpmat.analysis.report_stats.improvement`).
+
+    :param timed: also ``P(reference reaches REACH sooner)`` (:func:`sooner_scores`; the success rate)
+    """
     out = []
     for env in sorted({r.env for r in runs}):
         finals = _finals(runs, env, last)
         algo = reference_name(finals, reference)
         if algo is None or len(finals[algo]) < min_runs:
             continue
+        mine = [r for r in runs if r.env == env and r.algo == algo]
         for other in sorted(set(finals) - {algo}):
             if len(finals[other]) >= min_runs:
                 prob, ci = report_stats.improvement(finals[algo], finals[other], n_boot, seed=seed)
-                out.append(Improvement(env, algo, other, (len(finals[algo]), len(finals[other])), prob, ci))
+                sooner = None
+                if timed:
+                    theirs = [r for r in runs if r.env == env and r.algo == other]
+                    horizon = min(int(r.timesteps[-1]) for r in mine + theirs)
+                    sooner = report_stats.improvement(sooner_scores(mine, horizon), sooner_scores(theirs, horizon),
+                                                      n_boot, seed=seed)
+                out.append(Improvement(env, algo, other, (len(finals[algo]), len(finals[other])), prob, ci, sooner))
     return out
 
 
@@ -333,14 +356,23 @@ def improvement_table(items: Sequence[Improvement], last: int = LAST_N) -> str:
     """Markdown: one line per (env, other algorithm); "" when there is nothing to compare."""
     if not items:
         return ""
-    lines = ["| env | algorithm | vs | runs | P(algorithm > vs) [95% CI] |", "|---|---|---|---|---|"]
+    timed = any(i.sooner is not None for i in items)
+    lines = ["| env | algorithm | vs | runs | P(algorithm > vs) [95% CI] |"
+             + (f" P(algorithm reaches {REACH:g} sooner) [95% CI] |" if timed else ""),
+             "|---|---|---|---|---|" + ("---|" if timed else "")]
     for i in items:
-        lines.append(f"| {i.env} | {i.algo} | {i.other} | {i.n_runs[0]} vs {i.n_runs[1]} | "
-                     f"{i.probability:.2f} [{i.ci[0]:.2f}, {i.ci[1]:.2f}] |")
+        line = (f"| {i.env} | {i.algo} | {i.other} | {i.n_runs[0]} vs {i.n_runs[1]} | "
+                f"{i.probability:.2f} [{i.ci[0]:.2f}, {i.ci[1]:.2f}] |")
+        if timed:
+            line += " — |" if i.sooner is None else f" {i.sooner[0]:.2f} [{i.sooner[1][0]:.2f}, {i.sooner[1][1]:.2f}] |"
+        lines.append(line)
     lines += ["", f"Probability of improvement: the chance that a run of the algorithm ends above a run of the "
               f"other (final = mean of the last {last} evaluations; ties count one half), with rliable's "
               "stratified bootstrap 95% CI (runs of each resampled independently; shown from 3 runs each). "
               "0.5 = no difference."]
+    if timed:
+        lines.append(f"Reaching {REACH:g} sooner: the same on each run's steps to its first evaluation at {REACH:g} or "
+                     "more, up to the shorter budget of the two; two runs that both missed it by then tie.")
     return "\n".join(lines)
 
 
@@ -598,7 +630,7 @@ def build_report(paths: Iterable[str | Path], out_dir: str | Path, last: int = L
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = summarize(runs, last, min_runs_iqm, seed=seed)
-    better = improvements(runs, reference, last, min_runs_iqm, seed=seed)
+    better = improvements(runs, reference, last, min_runs_iqm, seed=seed, timed=metric == "success")
     curves = plot_curves(runs, out / "learning_curves.png", seed=seed, metric=metric, published=published)
     profiles = plot_profiles(runs, out / "performance_profiles.png", last, seed=seed, metric=metric)
     scores = out / "final_scores.csv"
