@@ -2,8 +2,8 @@
 # The runs that compare settings of RPMAT's order and role mechanism, and the SMAX runs, behind
 # docs/results.md ("The order and the roles", "SMAX 2s3z", "SMAX 3s5z_vs_3s6z"). Run folders land in
 # ${LOGS:-logs/mechanism}/<group>/<setting>/<algo>/<env>_<k>/.
-# Usage: bash experiments/mechanism_runs.sh [order_n4|order_n4_presets|order_n2|order_n2_baselines|smax|smax_scale5|smax_controls|smax_rpmat|smax_hetero|mujoco|collect]
-#   order_n4, order_n4_presets, order_n2, order_n2_baselines, smax, smax_scale5, smax_controls, smax_rpmat, smax_hetero, mujoco: run that group's runs,
+# Usage: bash experiments/mechanism_runs.sh [order_n4|order_n4_presets|order_n2|order_n2_rpmat|order_n2_baselines|smax|smax_scale5|smax_controls|smax_rpmat|smax_hetero|mujoco|collect]
+#   order_n4, order_n4_presets, order_n2, order_n2_rpmat, order_n2_baselines, smax, smax_scale5, smax_controls, smax_rpmat, smax_hetero, mujoco: run that group's runs,
 #   ${JOBS:-2} at a time (one torch thread each).
 #   collect (ONLY="group ..." for some groups): copy the finished runs (evaluations.npz, config.yml,
 #   command.txt, the order and role diagnostics as liveness.csv; no zips) into
@@ -103,6 +103,12 @@ order_n2() {  # order game n=2, k=4, T=4, reveal="first", 40k steps, every prese
         for setting in paper hard_logit; do
             echo "run order_first_n2_40k $setting rpmat $seed 40000 \"\${ORDER_N2[@]}\""
         done
+    done | queue
+}
+
+order_n2_rpmat() {  # rpmat at SETTING (a SETTINGS name) on the same game, as in order_n2
+    for seed in $SEEDS; do
+        echo "run order_first_n2_40k ${SETTING:?SETTING names the rpmat setting} rpmat $seed 40000 \"\${ORDER_N2[@]}\""
     done | queue
 }
 
