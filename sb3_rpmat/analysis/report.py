@@ -37,6 +37,7 @@ and seed come from ``config.yml`` when present, else from the folder names
 from __future__ import annotations
 
 import csv
+from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -161,9 +162,7 @@ def read_label_notes(path: str | Path) -> dict[str, str]:
 def label_table(runs: Sequence[Run], notes: dict[str, str]) -> str:
     """What each of the runs' labels runs (``notes``), one row per label with its number of runs;
     a label the notes leave out shows ``—``."""
-    counts: dict[str, int] = {}
-    for run in runs:
-        counts[run.algo] = counts.get(run.algo, 0) + 1
+    counts = Counter(run.algo for run in runs)
     lines = ["| label | runs | what it runs |", "|---|---|---|"]
     lines += [f"| `{label}` | {counts[label]} | {notes.get(label, '—')} |" for label in sorted(counts)]
     return "\n".join(lines)
@@ -229,13 +228,18 @@ def summarize(runs: Sequence[Run], last: int = LAST_N, min_runs_iqm: int = 3, n_
     return rows
 
 
+def mean_steps_label(steps: float) -> str:
+    """A mean step count, short (:func:`steps_label`), rounded to thousands from 1,000 on."""
+    return steps_label(steps if steps < 1e3 else round(steps, -3))
+
+
 def reach_text(reach: Sequence[int | None]) -> str:
     """``"312k (3/3)"``: the mean steps to :data:`REACH` over the runs that reached it, and how many did."""
     hit = [x for x in reach if x is not None]
     if not hit:
         return f"— (0/{len(reach)})"
     steps = float(np.mean(hit))
-    return f"{steps_label(steps if steps < 1e3 else round(steps, -3))} ({len(hit)}/{len(reach)})"
+    return f"{mean_steps_label(steps)} ({len(hit)}/{len(reach)})"
 
 
 def capped_reach(reach: Sequence[int | None], budgets: Sequence[int]) -> tuple[float, bool]:
@@ -253,7 +257,7 @@ def capped_reach(reach: Sequence[int | None], budgets: Sequence[int]) -> tuple[f
 def capped_reach_text(reach: Sequence[int | None], budgets: Sequence[int]) -> str:
     """``"758k"``, or ``"≥ 758k"`` where some run never reached :data:`REACH` (:func:`capped_reach`)."""
     steps, censored = capped_reach(reach, budgets)
-    return ("≥ " if censored else "") + steps_label(steps if steps < 1e3 else round(steps, -3))
+    return ("≥ " if censored else "") + mean_steps_label(steps)
 
 
 def markdown_table(rows: Sequence[Row], last: int = LAST_N, metric: str = "return") -> str:
