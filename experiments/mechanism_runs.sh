@@ -2,13 +2,15 @@
 # The runs that compare settings of RPMAT's order and role mechanism, and the SMAX runs, behind
 # docs/results.md ("The order and the roles", "SMAX 2s3z", "SMAX 3s5z_vs_3s6z"). Run folders land in
 # ${LOGS:-logs/mechanism}/<group>/<setting>/<algo>/<env>_<k>/.
-# Usage: bash experiments/mechanism_runs.sh [order_n4|order_n4_presets|order_n2|order_n2_rpmat|order_n2_baselines|smax|smax_scale5|smax_controls|smax_rpmat|smax_hetero|mujoco|collect]
+# Usage: bash experiments/mechanism_runs.sh [order_n4|order_n4_presets|order_n2|order_n2_rpmat|order_n2_baselines|smax|smax_scale5|smax_controls|smax_rpmat|smax_hetero|mujoco|collect|smax_protocol]
 #   order_n4, order_n4_presets, order_n2, order_n2_rpmat, order_n2_baselines, smax, smax_scale5, smax_controls, smax_rpmat, smax_hetero, mujoco: run that group's runs,
 #   ${JOBS:-2} at a time (one torch thread each).
 #   collect (ONLY="group ..." for some groups): copy the finished runs (evaluations.npz, config.yml,
 #   command.txt, the order and role diagnostics as liveness.csv; no zips) into
 #   results/<group>/seeds/<label>/<algo>_s<seed>/ (label: the algorithm, with "_<setting>" for
 #   a setting other than the default) and rebuild each group's report from them, one label each.
+#   smax_protocol: from collected results only, the 3s5z_vs_3s6z report at the budget rule "1M steps,
+#   or 2M for a seed that had not reached 0.8 by 1M" (results/smax_3s5z_vs_3s6z_protocol/).
 set -euo pipefail
 cd "${CODE:-$(dirname "$0")/..}"   # CODE: run the code of another checkout (e.g. one fixed commit)
 PY=${PY:-.venv/bin/python}
@@ -214,6 +216,26 @@ print("\n".join(d for d in sys.argv[1:] if is_finished(d)))' "$LOGS/$group"/*/*/
         "$PY" evaluate.py --report "${labels[@]}" --metric "$metric" --reference "$reference" \
             "${notes[@]}" --out "results/$group" --no-progress
     done
+}
+
+smax_protocol() {  # each preset's three 1M seeds on 3s5z_vs_3s6z, a seed rerun to 2M taking its 2M run
+    local one=results/smax_3s5z_vs_3s6z_1000k/seeds two=results/smax_3s5z_vs_3s6z_2000k/seeds
+    local out=results/smax_3s5z_vs_3s6z_protocol entry preset label seed run labels=()
+    mkdir -p "$out"
+    printf 'label\trun\n' > "$out/runs.tsv"  # which run folder stands for each seed
+    # preset = the label of its current SMAX settings among the 1M runs
+    for entry in rpmat=rpmat_scale5_clip0.2 mat=mat_dense20 pmat=pmat_dense20 mappo=mappo; do
+        preset=${entry%%=*} label=${entry#*=}
+        for seed in 0 1 2; do
+            run=$two/$preset/${preset}_s$seed
+            [ -d "$run" ] || run=$one/$label/${preset}_s$seed
+            [ -d "$run" ] || { echo "missing: $run" >&2; exit 1; }
+            labels+=("$preset=$run")
+            printf '%s\t%s\n' "$preset" "$run" >> "$out/runs.tsv"
+        done
+    done
+    "$PY" evaluate.py --report "${labels[@]}" --metric success --reference rpmat \
+        --labels "$out/labels.csv" --out "$out" --no-progress
 }
 
 "${1:-order_n4}"
