@@ -221,8 +221,6 @@ print("\n".join(d for d in sys.argv[1:] if is_finished(d)))' "$LOGS/$group"/*/*/
 smax_protocol() {  # each preset's three 1M seeds on 3s5z_vs_3s6z, a seed rerun to 2M taking its 2M run
     local one=results/smax_3s5z_vs_3s6z_1000k/seeds two=results/smax_3s5z_vs_3s6z_2000k/seeds
     local out=results/smax_3s5z_vs_3s6z_protocol entry preset label seed run labels=()
-    mkdir -p "$out"
-    printf 'label\trun\n' > "$out/runs.tsv"  # which run folder stands for each seed
     # preset = the label of its current SMAX settings among the 1M runs
     for entry in rpmat=rpmat_scale5_clip0.2 mat=mat_dense20 pmat=pmat_dense20 mappo=mappo; do
         preset=${entry%%=*} label=${entry#*=}
@@ -231,7 +229,6 @@ smax_protocol() {  # each preset's three 1M seeds on 3s5z_vs_3s6z, a seed rerun 
             [ -d "$run" ] || run=$one/$label/${preset}_s$seed
             [ -d "$run" ] || { echo "missing: $run" >&2; exit 1; }
             labels+=("$preset=$run")
-            printf '%s\t%s\n' "$preset" "$run" >> "$out/runs.tsv"
         done
     done
     "$PY" evaluate.py --report "${labels[@]}" --metric success --reference rpmat \
