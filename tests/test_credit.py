@@ -200,7 +200,7 @@ def test_leader_share_per_role():
 
 
 def test_table_roles_are_the_argmax_roles_counted_and_episodes_are_numbered(tmp_path):
-    # seeded: an unseeded init gives every agent the same greedy role in about 1 of 20 draws
+    # seeded: an unseeded init can give every agent the same greedy role, failing the check below
     model = make_model("rpmat", _game(n_envs=2, seed=5), n_steps=8, batch_size=8, seed=0)
     study = credit.run_credit_study(model, _game(n_envs=2, seed=5), n_episodes=5, n_boot=100)
     counted: Counter[int] = Counter()
