@@ -40,7 +40,7 @@ slow: install  ## slow learning checks only (the sweep tests run alone: sweep-ch
 	$(BIN)/python -m pytest -m "slow and not sweep" -n 2 -rP
 
 sweep-check: install  ## the Ray Tune sweep tests (grid speed-up, resume, search, Ctrl-C), alone on the machine
-	$(BIN)/python -m pytest -p no:xdist -m sweep -rs tests/test_sweep.py
+	$(BIN)/python -m pytest -p no:xdist -m sweep -rs tests/test_sweep.py tests/test_package.py
 
 test-all: install  ## every test, slow and sweep ones included
 	$(BIN)/python -m pytest -n 2

@@ -24,7 +24,11 @@ are the adapter's bit for bit at the tests' sizes (3-4 battles of 3m and 2s3z); 
 or a larger map XLA compiles the batched float arithmetic differently, so entries can differ in
 their last bits (measured after one step: up to 4e-6 on 2s3z's state entries, which reach about
 25, with 32 battles; 1e-8 on 3s5z_vs_3s6z's observations with 4), and long trajectories then
-drift apart as another seed's would. The same code, seed and ``n_envs`` repeat a run exactly.
+drift apart as another seed's would. On one machine the same code, lock, seed and ``n_envs``
+repeat a run bit for bit; on another CPU model they need not, as the math libraries (XLA's, and
+torch's for the policy) take other code paths there: an rpmat SMAX run made on an AMD EPYC CPU
+differs from the same command's run on the Intel Xeon the committed results ran on from its
+first evaluation.
 """
 
 from __future__ import annotations

@@ -17,9 +17,9 @@ from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.utils import obs_as_tensor
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_rpmat.analysis.liveness import LivenessRecorder
 from sb3_rpmat.buffers import RPMATRolloutBuffer
 from sb3_rpmat.common.batched_subproc import env_groups
+from sb3_rpmat.common.liveness import LivenessRecorder
 from sb3_rpmat.common.spaces import env_actions
 from sb3_rpmat.policies import RPMATPolicy, TensorDict
 from sb3_rpmat.role_memory import RoleMemory, put_rows, take_rows
@@ -28,13 +28,11 @@ from sb3_rpmat.role_memory import RoleMemory, put_rows, take_rows
 class RolloutMixin(OnPolicyAlgorithm):
     """The rollout collection of :class:`~sb3_rpmat.rpmat.RPMAT` (``class RPMAT(RolloutMixin, PPO)``).
 
-    Uses the algorithm's ``policy`` (an :class:`~sb3_rpmat.policies.RPMATPolicy`), its
-    ``overlap_rollout`` flag and the role memory it carries between steps (``_role_memory``),
-    all set up by ``RPMAT``.
+    Uses the algorithm's ``policy`` (an :class:`~sb3_rpmat.policies.RPMATPolicy`) and the role
+    memory it carries between steps (``_role_memory``), both set up by ``RPMAT``.
     """
 
     policy: RPMATPolicy
-    overlap_rollout: bool
     _role_memory: RoleMemory | None
     _liveness: LivenessRecorder
 
@@ -61,11 +59,11 @@ class RolloutMixin(OnPolicyAlgorithm):
         Follows the structure of SB3's ``OnPolicyAlgorithm.collect_rollouts`` (callbacks, info
         buffer, time-limit bootstrapping), with per-agent values and the role memory.
         With a :class:`~sb3_rpmat.common.batched_subproc.BatchedSubprocVecEnv` of several env
-        groups (``overlap_rollout``), the policy acts for one group's envs while the others
+        groups, the policy acts for one group's envs while the others
         step (:meth:`_collect_groups`). The decoder folds its weights once for the rollout
         (``OrderedDecoder.fixed_weights``): a callback that changes the policy's weights in the
         middle of a rollout is not seen until the next one. At the end, the order's and the roles'
-        diagnostics over the rollout's steps (:mod:`sb3_rpmat.analysis.liveness`) go to the logger.
+        diagnostics over the rollout's steps (:mod:`sb3_rpmat.common.liveness`) go to the logger.
         """
         assert self._last_obs is not None, "No previous observation was provided"
         assert self._last_episode_starts is not None
@@ -73,7 +71,7 @@ class RolloutMixin(OnPolicyAlgorithm):
         rollout_buffer.reset()
         rollout_buffer.start_rollout(self._role_memory)
         callback.on_rollout_start()
-        groups = env_groups(env) if self.overlap_rollout else None
+        groups = env_groups(env)
         self._liveness = LivenessRecorder(self.policy.learns_order)
         with self.policy.decoder.fixed_weights():  # no update inside a rollout: fold once
             done = self._collect_groups(env, callback, rollout_buffer, n_rollout_steps, groups)
@@ -113,7 +111,7 @@ class RolloutMixin(OnPolicyAlgorithm):
 
         At every step, group by group: wait for the group's previous step (store it, advance its
         role memory), then act on its new observation and send the actions. With several groups of a
-        :class:`~sb3_rpmat.common.batched_subproc.BatchedSubprocVecEnv` (``overlap_rollout``) one
+        :class:`~sb3_rpmat.common.batched_subproc.BatchedSubprocVecEnv` one
         group's envs step while the policy acts for the next group; the last group acts after the
         step's callbacks, so with one group nothing is in flight when a callback stops the rollout.
         Callbacks run once per step of all envs. The same transitions are stored whatever the
@@ -165,7 +163,7 @@ class RolloutMixin(OnPolicyAlgorithm):
             assert record is not None
             obs_part, actions, starts_part, out, memory = record
             sent[group] = None
-            self._liveness.add(out.scores, out.order, out.roles, th.as_tensor(obs_part["alive"]))
+            self._liveness.add(out.scores, out.order, out.roles, th.as_tensor(obs_part["alive"]), out.role_probs)
             rollout_buffer.add(
                 obs_part, actions, self._agent_rewards(rewards, dones, infos), starts_part, out.agent_values,
                 out.agent_log_probs, out.order, out.order_log_prob, out.role_noise, memory,

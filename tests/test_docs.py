@@ -15,6 +15,7 @@ Covers README.md and docs/*.md:
 from __future__ import annotations
 
 import argparse
+import ast
 import importlib.util
 import os
 import re
@@ -194,10 +195,25 @@ def test_shown_options_exist(script: str) -> None:
     assert not unknown, f"{script}.py has no such options: {unknown}"
 
 
+def _unused_imports(code: str) -> list[str]:
+    """The names a block of code imports and never uses."""
+    tree = ast.parse(code)
+    imported = [(alias.asname or alias.name).split(".")[0] for node in ast.walk(tree)
+                if isinstance(node, (ast.Import, ast.ImportFrom)) for alias in node.names]
+    used = {node.id for node in ast.walk(tree) if isinstance(node, ast.Name)}
+    return [name for name in imported if name not in used]
+
+
+def test_unused_imports_are_found() -> None:
+    assert _unused_imports("import os\nfrom a import b, c\nprint(os.sep, c)") == ["b"]
+
+
 def test_readme_quickstart_runs(tmp_path: Path) -> None:
     python_blocks = [body for lang, body in _blocks(_read(ROOT / "README.md")) if lang == "python"]
     assert python_blocks, "the README has no ```python quickstart"
     code = python_blocks[0]
+    unused = _unused_imports(code)
+    assert not unused, f"the quickstart imports {unused} without using them"
     small, count = re.subn(r"\.learn\(\s*[\d_]+", ".learn(256", code)
     assert count == 1, "the quickstart should call learn(<steps>) once"
     saved = re.search(r"\.save\(\s*[\"']([^\"']+)[\"']", code)

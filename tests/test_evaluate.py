@@ -18,9 +18,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 import envs
 from sb3_rpmat import experiment
 from sb3_rpmat.analysis import orders
-from sb3_rpmat.experiment import ExperimentError
+from sb3_rpmat.experiment import ExperimentError, make_model
 from sb3_rpmat.nn.role_encoder import RoleOutput
-from sb3_rpmat.presets import make_model
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -315,7 +314,7 @@ def test_random_roles_do_not_count_as_following_the_leader(monkeypatch):
     from one random state: it must read 0 (the history plays no part), and leave the caller's torch
     stream where it was."""
     model = make_model("rpmat_random", _order_env(reveal="first"), n_steps=8, batch_size=8, seed=0)
-    monkeypatch.setattr(model.policy.scorer, "forward", lambda roles, o_hat: roles[..., 0])
+    monkeypatch.setattr(model.policy.scorer, "forward", lambda roles, o_hat, alive=None: roles[..., 0])
     obs = {key: th.as_tensor(value) for key, value in model.env.reset().items()}
     draws = {tuple(model.policy.act(obs, None, deterministic=True).order[0].tolist()) for _ in range(20)}
     assert len(draws) > 1  # the roles, and so the order, do change from call to call
@@ -341,5 +340,5 @@ def test_order_follows_the_leader_when_roles_read_the_first_step(monkeypatch):
         return logits, RoleOutput(logits, logits, length), None
 
     monkeypatch.setattr(policy, "_role_vectors", flag_roles)
-    monkeypatch.setattr(policy.scorer, "forward", lambda roles, o_hat: roles[..., 0])
+    monkeypatch.setattr(policy.scorer, "forward", lambda roles, o_hat, alive=None: roles[..., 0])
     assert orders.order_follows_the_leader(model, GAME["n_agents"], 4) == 1.0

@@ -12,6 +12,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 import envs
 from sb3_rpmat import make_model
 
+pytestmark = pytest.mark.usefixtures("first_minibatch_measured")  # the tests read first_minibatch_deviation
+
 CASES = [
     pytest.param("grf_3v1", dict(max_steps=40), "gfootball", "football", marks=pytest.mark.football),
     pytest.param("smax_3m", dict(max_steps=30), "jaxmarl", "smax", marks=pytest.mark.smax),

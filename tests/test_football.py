@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import os
+import re
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -124,3 +127,18 @@ def test_bad_arguments():
         FootballParallelEnv(rewards="scoring,goals")
     with pytest.raises(ValueError, match="n_agents"):
         FootballParallelEnv(scenario="11_vs_11_stochastic")
+
+
+def test_a_training_run_prints_no_gym_notice_and_ends_with_the_score_rate(tmp_path):
+    """gym's "unmaintained" notice is dropped in the main process and in the env workers; the summary
+    gives GRF's score rate (the paper's metric) beside the return."""
+    root = Path(__file__).resolve().parent.parent
+    argv = [sys.executable, str(root / "train.py"), "--algo", "mappo", "--env", "grf_3v1", "-n", "64", "--n-envs", "2",
+            "--vec-env", "subproc", "--hyperparams", "n_steps:32", "batch_size:64", "--eval-freq", "32",
+            "--eval-episodes", "1", "--save-freq", "0", "--no-progress", "-f", str(tmp_path)]
+    proc = subprocess.run(argv, cwd=tmp_path, capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "unmaintained" not in proc.stderr + proc.stdout
+    (summary,) = [line for line in proc.stdout.splitlines() if line.startswith("evaluations")]
+    assert re.search(r"last at 64 steps: score rate \d\.\d\d, return ", summary), summary

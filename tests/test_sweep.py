@@ -197,7 +197,7 @@ def test_search_refuses_to_overwrite_and_bad_spaces_fail_early(local_ray, tmp_pa
     bad.write_text("default:\n  learning_rat: {loguniform: [1.0e-5, 1.0e-3]}\n")
     options = sweep.SweepOptions(tune=True, algos=["mappo"], envs=["order_game"], space=str(bad),
                                  log_folder=str(tmp_path), n_timesteps=1024, eval_freq=512)
-    with pytest.raises(sweep.ExperimentError, match="unknown hyperparameter 'learning_rat'"):
+    with pytest.raises(sweep.ExperimentError, match=r"unknown keyword argument\(s\) learning_rat"):
         sweep.run_sweep(options)
     with pytest.raises(sweep.ExperimentError, match="nothing to resume"):
         sweep.run_sweep(sweep.SweepOptions(tune=True, algos=["mappo"], envs=["order_game"], resume=True,

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from sb3_rpmat.experiment import ExperimentError, load_hyperparams, make_env, model_kwargs
+from sb3_rpmat.experiment import ExperimentError, load_hyperparams, make_env, make_model, model_kwargs
 from sb3_rpmat.experiment.sweep.space import (
     SEARCH_DIR,
     _read_space,
@@ -16,7 +16,7 @@ from sb3_rpmat.experiment.sweep.space import (
     load_space,
     start_points,
 )
-from sb3_rpmat.presets import ALGOS, make_model
+from sb3_rpmat.presets import ALGOS
 
 MUJOCO = ["ant8x1", "halfcheetah6x1"]
 

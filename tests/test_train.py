@@ -21,8 +21,8 @@ from stable_baselines3.common.vec_env import VecEnvWrapper, VecNormalize
 
 import envs
 from sb3_rpmat import experiment
-from sb3_rpmat.experiment import ExperimentError
-from sb3_rpmat.presets import ALGOS, make_model
+from sb3_rpmat.experiment import ExperimentError, make_model
+from sb3_rpmat.presets import ALGOS
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -259,8 +259,9 @@ def test_sigkill_loses_at_most_one_evaluation_interval(tmp_path, capsys):
 @pytest.mark.parametrize(
     "extra, message",
     [
-        (["--hyperparams", "n_stepz:8"], "unknown hyperparameter 'n_stepz'"),
-        (["--hyperparams", "policy_kwargs:dict(n_embdd=8)"], "unknown policy_kwargs key 'n_embdd'"),
+        (["--hyperparams", "n_stepz:8"], "unknown keyword argument(s) n_stepz; known: "),
+        (["--hyperparams", "policy_kwargs:dict(n_embdd=8)"], "unknown keyword argument(s) n_embdd; known: "),
+        (["--algo", "mat", "--hyperparams", "rank_coef:5"], "'mat' does not use rank_coef"),
         (["--hyperparams", "policy_kwargs:{order: fixed}"], "policy_kwargs 'order' is what makes the preset"),
         (["--hyperparams", "seed:3"], "set by a train.py flag"),
         (["--hyperparams", "gamma"], "expects key:value"),

@@ -17,7 +17,8 @@ from sb3_rpmat.experiment import JointVecNormalize
 
 # Workers are forked (a second to start, against ~2 s with forkserver). JAX, loaded by other test
 # modules, warns about forking its threads; the workers here run MuJoCo / numpy envs only.
-pytestmark = pytest.mark.filterwarnings("ignore:os.fork\\(\\) was called:RuntimeWarning")
+pytestmark = [pytest.mark.filterwarnings("ignore:os.fork\\(\\) was called:RuntimeWarning"),
+              pytest.mark.usefixtures("first_minibatch_measured")]  # the tests read first_minibatch_deviation
 
 
 def _fns(n: int, factory=make_toy_reach) -> list:

@@ -113,7 +113,7 @@ def collect_order_stats(
     recorder = LivenessRecorder(bool(getattr(rollout.policy, "learns_order", False)))
     for obs, out, leaders in rollout:
         recorder.add(out.scores, out.order, out.roles if rollout.policy.role_mode != "none" else None,
-                     th.as_tensor(obs["alive"]))
+                     th.as_tensor(obs["alive"]), out.role_probs)
         order = out.order.cpu().numpy()  # (n_envs, n): order[:, k] = agent at position k
         np.add.at(agent_position, (order, np.broadcast_to(positions, order.shape)), 1)
         if out.roles is not None and rollout.policy.role_mode != "none":

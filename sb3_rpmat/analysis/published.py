@@ -9,7 +9,12 @@ agent there sees the full state, ours see their neighbourhood. Sources: docs/ref
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from sb3_rpmat.experiment.evaluations import Run
 
 
 @dataclass(frozen=True)
@@ -51,3 +56,9 @@ def within(env: str, max_steps: float) -> list[Curve]:
         if points:
             out.append(Curve(curve.algo, curve.source, points))
     return out
+
+
+def for_runs(runs: Sequence[Run], env: str, metric: str) -> list[Curve]:
+    """The published curves of ``env`` up to the last step its runs reached (returns only)."""
+    steps = [float(r.timesteps[-1]) for r in runs if r.env == env]
+    return within(env, max(steps) * 1.02) if metric == "return" and steps else []

@@ -49,9 +49,9 @@ from sb3_rpmat.experiment.hyperparams import (
     HYPERPARAMS_DIR,
     RESERVED_KEYS,
     SCHEDULE_KEYS,
-    get_algo,
     is_pattern,
     load_hyperparams,
+    make_model,
     merge,
     model_kwargs,
     parse_pairs,
@@ -88,6 +88,7 @@ from sb3_rpmat.experiment.runs import (
 )
 from sb3_rpmat.experiment.vec_env import (
     SUCCESS_KEYS,
+    SUCCESS_LABELS,
     VEC_ENV_CHOICES,
     VEC_ENVS,
     JointVecNormalize,
@@ -95,6 +96,7 @@ from sb3_rpmat.experiment.vec_env import (
     check_env_name,
     make_env,
     resolve_vec_env,
+    success_label,
 )
 
 __all__ = [
@@ -105,6 +107,7 @@ __all__ = [
     "RESERVED_KEYS",
     "SCHEDULE_KEYS",
     "SUCCESS_KEYS",
+    "SUCCESS_LABELS",
     "VEC_ENV_CHOICES",
     "VEC_ENVS",
     "ExperimentError",
@@ -124,7 +127,6 @@ __all__ = [
     "check_env_name",
     "check_spaces",
     "evaluate",
-    "get_algo",
     "is_finished",
     "is_pattern",
     "latest_checkpoint",
@@ -133,6 +135,7 @@ __all__ = [
     "load_run",
     "make_callbacks",
     "make_env",
+    "make_model",
     "merge",
     "model_kwargs",
     "new_run_dir",
@@ -148,6 +151,7 @@ __all__ = [
     "save_config",
     "save_model",
     "saved_steps",
+    "success_label",
     "tensorboard_dir",
     "validate_hyperparams",
     "vecnormalize_path",

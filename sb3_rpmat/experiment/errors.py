@@ -1,7 +1,7 @@
-"""The one exception of the experiment workflow."""
+"""The one exception of the experiment workflow (defined with the presets' own, in :mod:`sb3_rpmat.common.errors`)."""
 
 from __future__ import annotations
 
+from sb3_rpmat.common.errors import ExperimentError
 
-class ExperimentError(Exception):
-    """A user error (bad flag, file or hyperparameter), reported as one line."""
+__all__ = ["ExperimentError"]

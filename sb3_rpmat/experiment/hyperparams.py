@@ -1,19 +1,20 @@
-"""Hyperparameter files: parsing, ``inherit``, merging, validation, schedules and model keywords."""
+"""Hyperparameter files: parsing, ``inherit``, merging, validation, schedules, and the model they make."""
 
 from __future__ import annotations
 
 import ast
 import fnmatch
-import inspect
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import yaml
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.type_aliases import GymEnv
 from stable_baselines3.common.utils import LinearSchedule
 
 from sb3_rpmat.experiment.errors import ExperimentError
-from sb3_rpmat.presets import ALGOS, PRESET_KEYS, AlgoSpec, get_spec
+from sb3_rpmat.presets import check_kwargs, get_spec
 
 #: the package's hyperparameter files (package data: a wheel installs them as plain files beside the modules)
 HYPERPARAMS_DIR = Path(__file__).resolve().parent.parent / "hyperparams"
@@ -94,14 +95,6 @@ def merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any
 
 
 # ---------------------------------------------------------------------------- hyperparameters
-def get_algo(name: str) -> AlgoSpec:
-    """The preset ``name``, or an :class:`ExperimentError` listing the known ones."""
-    try:
-        return get_spec(name)
-    except KeyError as exc:
-        raise ExperimentError(str(exc.args[0])) from None
-
-
 def load_section_file(path: Path, seen: tuple[Path, ...], missing: str) -> dict[str, Any]:
     """The mapping of sections in a YAML file of an ``inherit`` chain, with one-line errors.
 
@@ -123,11 +116,20 @@ def load_section_file(path: Path, seen: tuple[Path, ...], missing: str) -> dict[
     return data
 
 
-def _read_sections(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, dict[str, Any]]:
-    """Sections of a hyperparameter file, after its ``inherit: <file stem>`` parent's."""
+Section = dict[str, Any]
+
+
+def _read_sections(path: Path, seen: tuple[Path, ...] = (),
+                   inherited: Callable[[Section], Section] | None = None) -> dict[str, Section]:
+    """Sections of a hyperparameter file, after its ``inherit: <file stem>`` parent's.
+
+    :param inherited: applied to each section the file inherits (its own sections are kept as written)
+    """
     data = load_section_file(path, seen, f"hyperparameter file {path} not found")
     parent = data.pop("inherit", None)
-    sections = _read_sections(path.parent / f"{parent}.yml", (*seen, path)) if parent else {}
+    sections = _read_sections(path.parent / f"{parent}.yml", (*seen, path), inherited) if parent else {}
+    if inherited is not None:
+        sections = {name: inherited(section) for name, section in sections.items()}
     for name, section in data.items():
         section = section or {}
         if not isinstance(section, dict):
@@ -138,8 +140,8 @@ def _read_sections(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, dict[st
     return sections
 
 
-def load_hyperparams(algo: str, env: str, conf_file: str | Path | None = None) -> dict[str, Any]:
-    """The ``default`` section of ``sb3_rpmat/hyperparams/<algo>.yml`` merged with the ``<env>`` section.
+def load_hyperparams(algo: str, env: str | None, conf_file: str | Path | None = None) -> dict[str, Any]:
+    r"""The ``default`` section of ``sb3_rpmat/hyperparams/<algo>.yml`` merged with the ``<env>`` section.
 
     These are the settings ``train.py --algo <algo> --env <env>`` starts from, as written in the
     file: algorithm keyword arguments, ``policy_kwargs``, and the experiment keys of
@@ -147,15 +149,20 @@ def load_hyperparams(algo: str, env: str, conf_file: str | Path | None = None) -
     strings (``"lin_5e-5"``); :func:`model_kwargs` turns the rest into constructor arguments, and
     ``make_model(algo, env, env_name=env)`` applies them directly.
 
+    A file that ``inherit``\ s another shares that file's settings with other presets: what the
+    preset leaves unused there (``transformer.yml``'s ``score_scale`` for ``mat``, which has no
+    priority scores; :meth:`~sb3_rpmat.presets.AlgoSpec.unused_keys`) is left out, while the
+    file's own sections keep every key, for :func:`validate_hyperparams` to refuse.
+
     :param algo: a preset name
     :param env: an env name; envs without a section of their own get the default one and the
-        pattern sections their name matches (:func:`env_section`)
+        pattern sections their name matches (:func:`env_section`); ``None``: the default section only
     :param conf_file: another YAML file with the same layout
     :return: the merged section (a new dict)
     """
-    get_algo(algo)
+    spec = get_spec(algo)
     path = Path(conf_file) if conf_file else HYPERPARAMS_DIR / f"{algo}.yml"
-    return env_section(_read_sections(path), env)
+    return env_section(_read_sections(path, inherited=spec.drop_unused), env)
 
 
 def is_pattern(name: str) -> bool:
@@ -163,60 +170,34 @@ def is_pattern(name: str) -> bool:
     return any(char in name for char in "*?[")
 
 
-def env_section(sections: Mapping[str, Mapping[str, Any]], env: str) -> dict[str, Any]:
+def env_section(sections: Mapping[str, Mapping[str, Any]], env: str | None) -> dict[str, Any]:
     """What ``env`` gets from a file's sections: ``default``, then every pattern section matching it
-    (``smax_*``, in file order, a parent file's first), then its own section, each merged over the last."""
+    (``smax_*``, in file order, a parent file's first), then its own section, each merged over the
+    last (``None``: ``default`` alone)."""
     merged = dict(sections.get("default", {}))
+    if env is None:
+        return merged
     for name, section in sections.items():
         if is_pattern(name) and fnmatch.fnmatchcase(env, name):
             merged = merge(merged, section)
     return merge(merged, sections.get(env, {}))
 
 
-def _init_params(cls: type, follow_kwargs: bool) -> set[str]:
-    """Named ``__init__`` parameters of ``cls``; with ``follow_kwargs`` also the parents' that ``**kwargs`` reaches."""
-    names: set[str] = set()
-    for klass in cls.__mro__:
-        if "__init__" not in vars(klass):
-            continue
-        params = inspect.signature(vars(klass)["__init__"]).parameters.values()
-        named = {p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)} - {"self"}
-        names |= named
-        forwards = any(p.kind is p.VAR_KEYWORD for p in params)
-        if not forwards or (named and not follow_kwargs):
-            break
-    return names
-
-
 def validate_hyperparams(algo: str, hp: Mapping[str, Any]) -> None:
-    """Raise :class:`ExperimentError` naming the first key that ``algo`` does not accept."""
-    spec = get_algo(algo)
-    algo_class, policy_class = spec.algo_class, spec.policy_class
-    valid = (_init_params(algo_class, follow_kwargs=True) - set(RESERVED_KEYS)) | set(EXPERIMENT_KEYS)
+    """Raise :class:`ExperimentError` naming the first key that ``algo`` does not take or does not use.
+
+    Past the experiment keys (:data:`EXPERIMENT_KEYS`) and the keys the scripts set
+    (:data:`RESERVED_KEYS`), this is :func:`~sb3_rpmat.presets.check_kwargs`, the check that
+    :func:`make_model` applies to its own arguments.
+    """
     for key in hp:
         if key in RESERVED_KEYS:
             raise ExperimentError(f"hyperparameter {key!r} is set by a train.py flag (--{key.replace('_', '-')})")
-        if key not in valid:
-            raise ExperimentError(
-                f"unknown hyperparameter {key!r} for {algo} ({algo_class.__name__}); valid: {', '.join(sorted(valid))}"
-            )
     policy_kwargs = hp.get("policy_kwargs") or {}
     if not isinstance(policy_kwargs, Mapping):
         raise ExperimentError(f"policy_kwargs must be a mapping, got {policy_kwargs!r}")
-    # policies: their own named parameters, less what the algorithm passes itself (use_sde)
-    valid_policy = _init_params(policy_class, follow_kwargs=False) - {"observation_space", "action_space",
-                                                                       "lr_schedule", "use_sde"}
-    for key, value in policy_kwargs.items():
-        if key not in valid_policy:
-            raise ExperimentError(
-                f"unknown policy_kwargs key {key!r} for {algo} ({policy_class.__name__}); "
-                f"valid: {', '.join(sorted(valid_policy))}"
-            )
-        if key in PRESET_KEYS and key in spec.policy_kwargs and spec.policy_kwargs[key] != value:
-            raise ExperimentError(
-                f"policy_kwargs {key!r} is what makes the preset {algo!r} ({key}={spec.policy_kwargs[key]!r}); "
-                f"pick another --algo instead (known: {', '.join(ALGOS)})"
-            )
+    algo_kwargs = {key: value for key, value in hp.items() if key not in EXPERIMENT_KEYS and key != "policy_kwargs"}
+    check_kwargs(algo, algo_kwargs, policy_kwargs)
     for key in ("n_envs", "n_timesteps"):
         if key in hp and (not isinstance(hp[key], (int, float)) or hp[key] < 1):
             raise ExperimentError(f"hyperparameter {key} must be a positive number, got {hp[key]!r}")
@@ -257,3 +238,42 @@ def model_kwargs(hp: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]
         if key in policy_kwargs:
             policy_kwargs[key] = _resolve_name(policy_kwargs[key], key)
     return algo_kwargs, policy_kwargs
+
+
+def make_model(name: str, env: GymEnv, policy_kwargs: dict[str, Any] | None = None, env_name: str | None = None,
+               **kwargs: Any) -> BaseAlgorithm:
+    """Build the preset ``name`` on ``env`` with the settings of its hyperparameter file.
+
+    The algorithm and policy keyword arguments of ``sb3_rpmat/hyperparams/<name>.yml``: its
+    ``default`` section, merged with the ``<env_name>`` one when ``env_name`` is given, so that the
+    model is the one ``train.py --algo name --env env_name`` trains (schedules such as
+    ``"lin_5e-5"`` and names such as ``"nn.ReLU"`` resolved). The section's experiment keys
+    (``n_timesteps``, ``n_envs``, ``normalize``, ``env_kwargs``, ``eval_freq``, ...; see
+    :data:`EXPERIMENT_KEYS`) describe the env and the training run, which the caller builds, so
+    they are not applied here: read them with :func:`load_hyperparams` (``n_steps`` and
+    ``batch_size`` were chosen for ``n_envs`` envs).
+
+    Precedence, lowest first: the preset's keyword arguments, the hyperparameter file's, then
+    ``policy_kwargs`` and ``kwargs`` given here (policy kwargs merged key by key). Keywords the
+    preset does not take or does not use, and those that would make it another preset, are
+    refused (:func:`~sb3_rpmat.presets.check_kwargs`), as in a hyperparameter file.
+
+    :param name: a key of :data:`~sb3_rpmat.presets.ALGOS`
+    :param env: the (vectorised) joint env
+    :param policy_kwargs: merged over the preset's and the file's policy kwargs
+    :param env_name: an env name of the registry (``"ant8x1"``, ``"order_game"``, ...), whose
+        section applies over the default one; ``None``: the default section alone
+    :param kwargs: algorithm keyword arguments (``seed``, ``device``, ``verbose`` included), merged
+        over the preset's and the file's
+    :return: the algorithm, with its policy built
+    :raises ExperimentError: an unknown preset (also a ``KeyError``), or a keyword it refuses (also
+        a ``TypeError``)
+    """
+    spec = get_spec(name)
+    check_kwargs(name, kwargs, policy_kwargs or {})
+    hp = load_hyperparams(name, env_name)
+    validate_hyperparams(name, hp)
+    file_algo, file_policy = model_kwargs(hp)
+    merged_policy = {**spec.policy_kwargs, **file_policy, **(policy_kwargs or {})}
+    return spec.algo_class(spec.policy_class, env, policy_kwargs=merged_policy,
+                           **{**spec.algo_kwargs, **file_algo, **kwargs})

@@ -18,10 +18,10 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_rpmat.experiment.errors import ExperimentError
-from sb3_rpmat.experiment.hyperparams import get_algo
 from sb3_rpmat.experiment.progress import Progress
 from sb3_rpmat.experiment.runs import latest_checkpoint, read_config, vecnormalize_path
 from sb3_rpmat.experiment.vec_env import make_env
+from sb3_rpmat.presets import get_spec
 
 #: info keys reported as an env metric by :func:`evaluate` (read at the end of each episode)
 METRIC_KEYS = ("won", "score", "goal")
@@ -57,7 +57,7 @@ def check_spaces(model: BaseAlgorithm, venv: VecEnv, where: str) -> None:
 
 def load_for_training(algo: str, checkpoint: Path, device: str = "auto") -> BaseAlgorithm:
     """Load a checkpoint with the preset's own class (``RPMAT.load``: ``PPO.load`` would train plain PPO)."""
-    return _load_zip(get_algo(algo).algo_class, Path(checkpoint), device)
+    return _load_zip(get_spec(algo).algo_class, Path(checkpoint), device)
 
 
 @dataclass
@@ -101,7 +101,7 @@ def load_run(
     run_dir = path if path.is_dir() else path.parent
     config = read_config(run_dir) if (run_dir / "config.yml").is_file() or path.is_dir() else {}
     if config.get("algo") is not None:
-        get_algo(config["algo"])
+        get_spec(config["algo"])
     env_name = env or config.get("env")
     if env_name is None:
         raise ExperimentError(f"{path} is not inside a run folder: pass --env NAME (and --env-kwargs)")

@@ -19,6 +19,8 @@ from sb3_rpmat.experiment.errors import ExperimentError
 
 #: the first of these info keys becomes ``info["is_success"]``, which EvalCallback saves as ``successes``
 SUCCESS_KEYS = ("won", "score")
+#: what ``successes`` measure, by the registry extra of the env: SMAX's win rate, GRF's score rate
+SUCCESS_LABELS = {"smax": "win rate", "football": "score rate"}
 #: ``--vec-env`` choices: one process (dummy), one process per env (SB3's subproc), or worker
 #: processes holding several envs each (batched, :class:`BatchedSubprocVecEnv`; laid out by
 #: :func:`~sb3_rpmat.common.batched_subproc.batched_layout` for an overlapped rollout or not)
@@ -66,6 +68,15 @@ class SuccessInfo(gymnasium.Wrapper):
             if key is not None:
                 info["is_success"] = float(info[key])
         return obs, reward, terminated, truncated, info
+
+
+def success_label(name: str) -> str:
+    """What the ``successes`` of the env ``name`` measure (``"win rate"`` for SMAX, ``"score rate"`` for GRF)."""
+    try:
+        extra = envs.get_entry(name).extra
+    except KeyError:
+        extra = None
+    return SUCCESS_LABELS.get(extra or "", "success rate")
 
 
 def _make_env(name: str, env_kwargs: Mapping[str, Any]) -> gymnasium.Env:

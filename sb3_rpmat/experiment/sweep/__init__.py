@@ -43,11 +43,12 @@ try:
 except ImportError:  # pragma: no cover - depends on the installation
     raise ExperimentError("sweeps need the sweep extra: pip install -e '.[sweep]' (ray[tune], optuna)") from None
 
-from sb3_rpmat.experiment.hyperparams import get_algo, parse_pairs, validate_hyperparams
+from sb3_rpmat.experiment.hyperparams import parse_pairs, validate_hyperparams
 from sb3_rpmat.experiment.sweep import space as sweep_space
 from sb3_rpmat.experiment.sweep import summary as sweep_summary
 from sb3_rpmat.experiment.sweep.trial import SweepControl, TrialSettings, resolve_hyperparams, run_trial
 from sb3_rpmat.experiment.vec_env import VEC_ENV_CHOICES, check_env_name
+from sb3_rpmat.presets import get_spec
 
 
 @dataclass
@@ -250,7 +251,7 @@ def _check(options: SweepOptions) -> None:
     if options.cpus_per_trial < 1 or options.gpus_per_trial < 0 or options.trials < 1:
         raise ExperimentError("--cpus-per-trial and --trials must be >= 1, --gpus-per-trial >= 0")
     for algo in options.algos:
-        get_algo(algo)
+        get_spec(algo)
 
 
 def _settings(options: SweepOptions, name: str, log_folder: Path) -> TrialSettings:

@@ -36,11 +36,11 @@ from sb3_rpmat.experiment.errors import ExperimentError
 from sb3_rpmat.experiment.hyperparams import (
     HYPERPARAMS_DIR,
     _coerce,
-    get_algo,
     load_section_file,
     merge,
     validate_hyperparams,
 )
+from sb3_rpmat.presets import get_spec
 
 SEARCH_DIR = HYPERPARAMS_DIR / "search"
 #: distribution names of a search-space file
@@ -130,7 +130,7 @@ def parse_rollout(text: Any) -> tuple[int, int]:
 
 
 def _section(algo: str, env: str, path: str | Path | None) -> dict[str, Any]:
-    get_algo(algo)
+    get_spec(algo)
     sections = _read_space(Path(path) if path else SEARCH_DIR / f"{algo}.yml")
     return _merge_space(sections.get("default", {}), sections.get(env, {}))
 
@@ -241,7 +241,7 @@ def preset_value(algo: str, key: str, base: Mapping[str, Any]) -> Any:
     """What a run of ``algo`` with hyperparameters ``base`` uses for the space key ``key``
     (dotted for ``policy_kwargs``; ``rollout`` and ``minibatches`` derived): the value in ``base``,
     else the preset's own keyword, else the constructor's default (``None`` where there is none)."""
-    spec = get_algo(algo)
+    spec = get_spec(algo)
     if key in DERIVED_KEYS:
         n_envs = int(base.get("n_envs", 1))
         n_steps = int(base.get("n_steps", _default(spec.algo_class, "n_steps")))

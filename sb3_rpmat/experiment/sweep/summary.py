@@ -22,7 +22,7 @@ from typing import Any
 import yaml
 from ray.tune import Result, ResultGrid
 
-from sb3_rpmat.analysis.report import Run, load_run, steps_label
+from sb3_rpmat.experiment.evaluations import Run, load_run, steps_label
 from sb3_rpmat.experiment.sweep.space import flatten
 from sb3_rpmat.experiment.sweep.trial import STATE_FILE, format_pairs, read_state
 

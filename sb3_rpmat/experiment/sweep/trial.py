@@ -1,4 +1,6 @@
-"""One sweep trial inside a Ray Tune worker: ``train.py``'s own ``run(args, argv)``, with hooks.
+"""One sweep trial inside a Ray Tune worker: ``train.py``'s own ``run(args, argv)``
+(:func:`sb3_rpmat.experiment.train.run`, imported from the package, so that a sweep runs from an
+installed wheel as from a checkout), with hooks.
 
 A trial is a train.py run, into the same run folder ``<log>/<algo>/<env>_<k>/`` (its
 ``command.txt`` holds the train.py command that reproduces it). What the hooks add:
@@ -21,19 +23,16 @@ The trial's own output (train.py's lines) goes to ``train.log`` in its Tune tria
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import shutil
 import signal
-import sys
 import tempfile
 import time
 from collections.abc import Mapping
 from contextlib import redirect_stderr, redirect_stdout
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -43,8 +42,9 @@ from ray import tune
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 
+from sb3_rpmat.experiment import train
 from sb3_rpmat.experiment.callbacks import InterruptCallback, RunHooks, save_checkpoint
-from sb3_rpmat.experiment.hyperparams import HYPERPARAMS_DIR, load_hyperparams, merge
+from sb3_rpmat.experiment.hyperparams import load_hyperparams, merge
 from sb3_rpmat.experiment.runs import CHECKPOINT_RE, latest_checkpoint, read_config, vecnormalize_path
 from sb3_rpmat.experiment.sweep.space import to_hyperparams
 
@@ -147,20 +147,6 @@ class _Control:
             return ray.get(getattr(self.actor, method).remote(*args), timeout=30)
         except Exception:  # the driver went away: carry on, Tune stops the trial if it must
             return None
-
-
-def _train_module() -> ModuleType:
-    """``train.py`` at the checkout's root (next to the ``sb3_rpmat`` package), imported once."""
-    if "train" in sys.modules and hasattr(sys.modules["train"], "run"):
-        return sys.modules["train"]
-    path = HYPERPARAMS_DIR.parent.parent / "train.py"  # <checkout>/sb3_rpmat/hyperparams -> <checkout>
-    spec = importlib.util.spec_from_file_location("train", path)
-    if spec is None or spec.loader is None:
-        raise FileNotFoundError(f"{path} not found: a sweep trial runs train.py from the project's checkout")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["train"] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 def _last_evaluation(run_dir: Path) -> tuple[int, float] | None:
@@ -365,7 +351,6 @@ class Trial(RunHooks):
                 _discard(self.run_dir)
                 self.run_dir = None
         argv = (["-i", str(checkpoint)] if checkpoint is not None else self._fresh_argv()) + common
-        train = _train_module()
         try:
             result = train.run(train.parse_args(argv), ["train.py", *argv], hooks=self)
         except BaseException as exc:  # SystemExit: Tune stopped the trial (ASHA) while it reported
