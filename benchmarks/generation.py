@@ -8,7 +8,7 @@ per env step; the "rollout step" lines time ``advance_memory`` + ``act`` in both
 The two decoding modes of the same weights take turns in interleaved rounds
 (``cache``: the library's decoding, keys/values kept, one token per position; ``recompute``: the
 decoder rerun on the whole prefix at every position, as the official MAT does, from
-``benchmarks/recompute.py``). The calls are timed as a
+``sb3_rpmat/nn/recompute.py``). The calls are timed as a
 rollout makes them, inside ``decoder.fixed_weights()``: the cached mode folds its weights once
 (the split reports that one-off cost as ``fold``; outside a rollout every call pays it).
 Sizes are ant8x1's (obs 40, act 1, n_embd 64, 1 block, 1 head);
@@ -29,11 +29,11 @@ from typing import Any
 
 import numpy as np
 import torch as th
-from common import check, interleaved, median_ratio, parser, print_table, setup, synchronize, write_json
+from common import check, interleaved, median_ratio, parser, preset, print_table, setup, synchronize, write_json
 from gymnasium import spaces
-from recompute import generate_recomputed, recomputing
 
 from sb3_rpmat.common.kernels import native_kernels
+from sb3_rpmat.nn.recompute import generate_recomputed, recomputing
 from sb3_rpmat.plackett_luce import PlackettLuce
 from sb3_rpmat.policies import RPMATPolicy
 from sb3_rpmat.presets import get_spec
@@ -71,7 +71,8 @@ def build(algo: str, n: int, device: th.device, seed: int = 0) -> RPMATPolicy:
     """The preset's policy; both decoding modes share these weights (:func:`decoding` switches)."""
     obs_space, act_space = joint_spaces(n)
     th.manual_seed(seed)
-    policy = RPMATPolicy(obs_space, act_space, lambda _: 1e-4, **get_spec(algo).policy_kwargs)
+    name, overrides = preset(algo)  # "rpmat:tokens=action": a preset with policy keywords over its own
+    policy = RPMATPolicy(obs_space, act_space, lambda _: 1e-4, **{**get_spec(name).policy_kwargs, **overrides})
     policy.set_training_mode(False)
     return policy.to(device)
 
@@ -304,7 +305,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
 if __name__ == "__main__":
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--algos", nargs="+", default=["rpmat_window", "rpmat", "mat"],
-                   help="presets (sb3_rpmat.presets.ALGOS)")
+                   help="presets (sb3_rpmat.presets.ALGOS), optionally with policy keywords: rpmat:tokens=action")
     p.add_argument("--agents", nargs="+", type=int, default=[8, 32], help="numbers of agents")
     p.add_argument("--batches", nargs="+", type=int, default=[8, 40], help="batch sizes (envs per call)")
     p.add_argument("--rounds", type=int, default=21, help="interleaved rounds (medians over them)")

@@ -2,8 +2,8 @@
 # The runs that compare settings of RPMAT's order and role mechanism, and the SMAX runs, behind
 # docs/results.md ("The order and the roles", "SMAX 2s3z", "SMAX 3s5z_vs_3s6z"). Run folders land in
 # ${LOGS:-logs/mechanism}/<group>/<setting>/<algo>/<env>_<k>/.
-# Usage: bash experiments/mechanism_runs.sh [order_n4|order_n4_presets|order_n2|order_n2_rpmat|order_n2_baselines|smax|smax_scale5|smax_controls|smax_rpmat|smax_hetero|mujoco|collect|smax_protocol]
-#   order_n4, order_n4_presets, order_n2, order_n2_rpmat, order_n2_baselines, smax, smax_scale5, smax_controls, smax_rpmat, smax_hetero, mujoco: run that group's runs,
+# Usage: bash experiments/mechanism_runs.sh [order_n4|order_n4_presets|order_tokens|order_n2|order_n2_rpmat|order_n2_baselines|smax|smax_scale5|smax_controls|smax_rpmat|smax_hetero|mujoco|collect|smax_protocol]
+#   order_n4, order_n4_presets, order_tokens, order_n2, order_n2_rpmat, order_n2_baselines, smax, smax_scale5, smax_controls, smax_rpmat, smax_hetero, mujoco: run that group's runs,
 #   ${JOBS:-2} at a time (one torch thread each).
 #   collect (ONLY="group ..." for some groups): copy the finished runs (evaluations.npz, config.yml,
 #   command.txt, the order and role diagnostics as liveness.csv; no zips) into
@@ -55,6 +55,13 @@ declare -A SETTINGS=(
     # MAT's MA-MuJoCo settings for mat, which has a tuned halfcheetah6x1 section: more seeds of the
     # mat runs of results/halfcheetah/, labelled `mat` as those are
     [mat_mujoco]="learning_rate:5.0e-5;clip_range:0.05;n_epochs:10;ent_coef:0.001;batch_size:100"
+    # what a decoder token says of the agent that acted before, over a preset's own tokens
+    [action_tokens]="policy_kwargs:dict(tokens='action')"  # MAT's: which actions came before, not whose
+    [agent_tokens]="policy_kwargs:dict(tokens='agent')"    # the acting agent's o_hat, no role vector
+    # the order's form over rpmat's defaults (unbounded logits, entropy held above 0.5 of log n!)
+    [notarget]="order_entropy_target:None"                  # unbounded logits, no entropy floor
+    [paper5_tokens]="policy_kwargs:dict(score_form='paper', score_scale=5.0);order_entropy_target:None"
+    [roleinfo]="role_info_coef:0.1"                         # the role information bonus
 )
 ORDER_N2=(--env order_game --eval-freq 5000 --eval-episodes 32
           --env-kwargs n_agents:2 n_symbols:4 episode_length:4 reveal:first)
@@ -96,6 +103,16 @@ order_n4_presets() {  # the same game for the presets at their defaults (results
             for algo in $algos; do
                 echo "run order_first_n4_150k_presets default $algo $seed 150000 \"\${ORDER_N4[@]}\""
             done
+        done
+    done | queue
+}
+
+order_tokens() {  # order game n=4 at 150k: the presets with tokens that say who acted
+    # (results/order_first_n4_150k_tokens/), ALGOS (default: rpmat mat_random) at SETTING (default: default)
+    local algo seed
+    for seed in $SEEDS; do
+        for algo in ${ALGOS:-rpmat mat_random}; do
+            echo "run order_first_n4_150k_tokens ${SETTING:-default} $algo $seed 150000 \"\${ORDER_N4[@]}\""
         done
     done | queue
 }
@@ -182,7 +199,7 @@ mujoco() {  # a MaMuJoCo env (ENV, default halfcheetah6x1) at STEPS (default 300
 
 collect() {
     local group run setting algo seed out labels metric label dir reference runs notes
-    for group in ${ONLY:-order_first_n4_150k order_first_n4_150k_presets order_first_n2_40k smax_2s3z smax_3s5z_vs_3s6z_1000k smax_3s5z_vs_3s6z_2000k smax_3s5z_500k smax_2s3z_1000k halfcheetah6x1_300k halfcheetah6x1_1000k ant8x1_1000k}; do
+    for group in ${ONLY:-order_first_n4_150k_tokens smax_3s5z_300k_tokens order_first_n4_150k order_first_n4_150k_presets order_first_n2_40k smax_2s3z smax_3s5z_vs_3s6z_1000k smax_3s5z_vs_3s6z_2000k smax_3s5z_500k smax_2s3z_1000k halfcheetah6x1_300k halfcheetah6x1_1000k ant8x1_1000k}; do
         [ -d "$LOGS/$group" ] || continue
         labels=()
         # finished runs only (experiment.is_finished): a run still going has a partial evaluations.npz
@@ -198,7 +215,8 @@ print("\n".join(d for d in sys.argv[1:] if is_finished(d)))' "$LOGS/$group"/*/*/
             out=results/$group/seeds/$label/${algo}_s$seed
             mkdir -p "$out"
             cp "$run/evaluations.npz" "$run/config.yml" "$out/"
-            if [ -f "$run/command.txt" ]; then cp "$run/command.txt" "$out/"; fi
+            # the run folder relative to a checkout, as a plain run of this script puts it
+            if [ -f "$run/command.txt" ]; then sed "s|-f ${LOGS%/}/|-f logs/mechanism/|" "$run/command.txt" > "$out/command.txt"; fi
             "$PY" -c "import sys; from sb3_rpmat.analysis.liveness import save_liveness as s; s(*sys.argv[1:])" \
                 "$run" "$out"
         done

@@ -8,7 +8,11 @@ One forward pass at rollout time:
    (Eq 5), or one of the ablations' stand-ins;
 3. priority scores ``S``: :class:`~sb3_rpmat.nn.rgca.RGCA` (Eq 8-10), or PMAT's observation MLP;
 4. an order ``sigma`` from Plackett-Luce over logits of ``S`` (Eq 11; ``score_form``, :mod:`sb3_rpmat.nn.rgca`);
-5. actions from :class:`~sb3_rpmat.nn.decoder.OrderedDecoder` in that order (Eq 12).
+5. actions from :class:`~sb3_rpmat.nn.decoder.OrderedDecoder` in that order (Eq 12), each token
+   saying which agent took the action before (``tokens``).
+
+Agents that have left the episode (``alive`` 0) are ordered after the living, contribute no
+factor to the order's probability or entropy, and are no keys of RGCA's attention.
 
 MAT, MAT-Random, PMAT, RPMAT-Fix and RPMAT-Random are settings of ``order`` and ``roles``
 (see :mod:`sb3_rpmat.presets`). The policy works with plain SB3 for acting (``PPO.load(path)``
@@ -40,6 +44,9 @@ from sb3_rpmat.role_memory import RoleBatch, RoleMemory, memory_type
 
 ORDER_MODES = ("learned", "fixed", "random")
 ROLE_MODES = ("learned", "agent_id", "random", "none")
+#: what a decoder token says of the agent that acted before: nothing (MAT's action-only token),
+#: its encoder features ``o_hat``, or those and its role vector ``g``
+TOKEN_MODES = ("action", "agent", "agent_role")
 #: what ``RPMATPolicy(sample_when_greedy=...)`` may keep sampled while the actions are greedy
 GREEDY_SAMPLED = ("order", "roles")
 TensorDict = dict[str, th.Tensor]
@@ -56,6 +63,7 @@ class ActOutput(NamedTuple):
     role_noise: th.Tensor | None  # (batch, n, n_roles): Gumbel noise or random roles, to replay
     scores: th.Tensor | None  # (batch, n) priority scores S in the policy's score form
     roles: th.Tensor | None  # (batch, n, role_dim) role vectors g fed to RGCA
+    role_probs: th.Tensor | None  # (batch, n, n_roles) noise-free softmax of the role logits
 
 
 class EvalOutput(NamedTuple):
@@ -66,6 +74,7 @@ class EvalOutput(NamedTuple):
     agent_entropy: th.Tensor  # (batch, n)
     order_log_prob: th.Tensor  # (batch,)
     order_entropy: th.Tensor  # (batch,)
+    order_max_entropy: th.Tensor  # (batch,) log m! for the m living agents: the entropy of uniform orders
     roles: RoleOutput | None
     scores: th.Tensor | None
 
@@ -89,11 +98,18 @@ class RPMATPolicy(ActorCriticPolicy):
     :param history_len: observations the role encoder sees (current one included); with
         ``role_memory="recurrent"``, the length of the chunks training runs the GRU over
         (truncated back-propagation through time)
-    :param role_memory: ``"window"``: the role GRU reruns over the last ``history_len`` observations
-        at every step (the default); ``"recurrent"``: its state is carried through the episode, one
-        GRU step per env step when acting, and training runs the GRU once over each chunk of
-        ``history_len`` consecutive steps from the state stored at its start (see
+    :param role_memory: ``"recurrent"`` (default): the role GRU's state is carried through the
+        episode, one GRU step per env step when acting, and training runs the GRU once over each
+        chunk of ``history_len`` consecutive steps from the state stored at its start;
+        ``"window"``: the GRU reruns over the last ``history_len`` observations at every step (see
         :mod:`sb3_rpmat.role_memory`)
+    :param tokens: what each decoder token says of the agent that took the previous action
+        (:mod:`sb3_rpmat.nn.decoder`): ``"action"``: nothing (MAT's token: which actions came
+        before, not whose); ``"agent"``: that agent's encoder features ``o_hat``; ``"agent_role"``
+        (default): those and its role vector ``g`` (needs ``roles`` other than ``"none"``)
+    :param order_lr_scale: the learning rate of what only makes the order (the scorer and the role
+        encoder) as a multiple of the policy's; they get their own optimizer parameter group, so
+        Adam's per-parameter scaling does not cancel ``rank_coef`` there
     :param gumbel_tau: Gumbel-Softmax temperature (Eq 5)
     :param score_scale: the Plackett-Luce logits' multiplier (an inverse temperature); 1 with
         ``score_form="paper"`` is the paper's Eq 10-11, 1 with ``"pmat"`` is PMAT's code
@@ -101,36 +117,38 @@ class RPMATPolicy(ActorCriticPolicy):
         (:mod:`sb3_rpmat.nn.rgca`): ``"paper"``: ``S = sigmoid(x)``, logits ``score_scale * S``;
         ``"pmat"``: ``S = 9 sigmoid(x) + 1``, order probabilities proportional to ``S ** score_scale``;
         ``"logit"``: ``S = x``, logits ``score_scale * x``
+    :param log_std_init: initial log-std of Gaussian actions
+    :param std_bound: ``None``: a free log-std; a number ``b``: std ``= b * sigmoid(p)``, in ``(0, b)``,
+        as MAT (``b = 0.5``; MAT's start ``0.5 * sigmoid(1) = 0.37`` is ``log_std_init = -1``)
+    :param use_sde: what SB3's algorithms pass; gSDE is not supported (must be ``False``)
+
+    Keyword-only switches that the presets leave at their defaults, for ablations and
+    evaluation (the role assignment's form, where the rank loss's gradient goes, the
+    initialisation, what stays sampled under greedy actions):
+
     :param role_assign: the role vectors ``g`` fed to RGCA (:mod:`sb3_rpmat.nn.role_encoder`):
         ``"soft"``: Gumbel-Softmax samples (Eq 5) in training, the noise-free softmax when acting
         greedily; ``"hard"``: one-hot samples with the soft gradient (straight-through) in
         training, the one-hot ``argmax`` when acting greedily
+    :param encoder_rank_grad: ``True``: the scores see the encoder's ``o_hat`` as it is, so the rank
+        loss (Eq 13) also trains the shared encoder, the value head's and the decoder's input;
+        ``False``: they see ``o_hat`` detached, so the rank loss trains only what makes the scores
+        (RGCA or PMAT's scorer, and the role encoder), as Eq 13's ratio is written, over "the
+        parameters of RGCA". The numbers acting and training compute are the same either way.
+    :param init: ``"mat"``: MAT's initialisation (orthogonal, gain 0.01 on output layers, ReLU gain
+        where an activation follows, zero biases; :mod:`sb3_rpmat.nn.init`) for the modules MAT
+        has, the encoder and the decoder, while RPMAT's own (role encoder, RGCA / PMAT scorer)
+        keep PyTorch's defaults; ``"torch"``: PyTorch's defaults everywhere. PMAT's scorer always
+        has PMAT's initialisation.
     :param sample_when_greedy: what stays sampled when acting greedily (``deterministic=True``), a
         subset of ``("order", "roles")``: the Plackett-Luce order, the Gumbel-Softmax (or hard)
         roles. Actions stay the greedy ones. ``()`` (default): everything greedy. Greedy orders and
         noise-free roles are inputs training may rarely see (``order/greedy_share``); keeping them
         sampled evaluates the policy on the inputs it was trained on. :meth:`set_sample_when_greedy`
         changes it on a loaded model.
-    :param encoder_rank_grad: ``True``: the scores see the encoder's ``o_hat`` as it is, so the rank
-        loss (Eq 13) also trains the shared encoder, the value head's and the decoder's input;
-        ``False``: they see ``o_hat`` detached, so the rank loss trains only what makes the scores
-        (RGCA or PMAT's scorer, and the role encoder), as Eq 13's ratio is written, over "the
-        parameters of RGCA". The numbers acting and training compute are the same either way.
-    :param log_std_init: initial log-std of Gaussian actions
-    :param std_bound: ``None``: a free log-std; a number ``b``: std ``= b * sigmoid(p)``, in ``(0, b)``,
-        as MAT (``b = 0.5``; MAT's start ``0.5 * sigmoid(1) = 0.37`` is ``log_std_init = -1``)
-    :param init: ``"mat"``: MAT's initialisation (orthogonal, gain 0.01 on output layers, ReLU gain
-        where an activation follows, zero biases; :mod:`sb3_rpmat.nn.init`) for the modules MAT
-        has, the encoder and the decoder, while RPMAT's own (role encoder, RGCA / PMAT scorer)
-        keep PyTorch's defaults; ``"mat_all"``: MAT's initialisation everywhere (RGCA's query,
-        value and output gains of 0.01 then cut the roles out of the scores at the start);
-        ``"torch"``: PyTorch's defaults everywhere. PMAT's scorer always has PMAT's initialisation.
-    :param use_sde: what SB3's algorithms pass; gSDE is not supported (must be ``False``)
 
     The class defaults are those of the ``rpmat`` preset (:mod:`sb3_rpmat.presets`, the default
-    section of ``hyperparams/rpmat.yml``), except ``role_memory``: the preset sets ``"recurrent"``,
-    while the class default stays ``"window"`` so that a checkpoint whose policy kwargs name no
-    role memory (saved before the preset switched) loads with the memory it was trained with.
+    section of ``hyperparams/rpmat.yml``).
     """
 
     def __init__(
@@ -146,19 +164,22 @@ class RPMATPolicy(ActorCriticPolicy):
         n_roles: int = 4,
         role_hidden: int = 64,
         history_len: int = 8,
-        role_memory: str = "window",
+        role_memory: str = "recurrent",
+        tokens: str = "agent_role",
         gumbel_tau: float = 1.0,
         score_scale: float = 1.0,
-        score_form: str = "paper",
-        role_assign: str = "soft",
-        encoder_rank_grad: bool = True,
-        sample_when_greedy: tuple[str, ...] | list[str] = (),
+        score_form: str = "logit",
+        order_lr_scale: float = 1.0,
         log_std_init: float = -1.0,
         std_bound: float | None = None,
-        init: str = "mat",
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
         use_sde: bool = False,
+        *,
+        role_assign: str = "soft",
+        encoder_rank_grad: bool = True,
+        init: str = "mat",
+        sample_when_greedy: tuple[str, ...] | list[str] = (),
         **unknown: Any,
     ) -> None:
         if unknown:
@@ -184,8 +205,16 @@ class RPMATPolicy(ActorCriticPolicy):
             raise ValueError(f"score_form must be one of {SCORE_FORMS}, got {score_form!r}")
         if role_assign not in ROLE_ASSIGN:
             raise ValueError(f"role_assign must be one of {ROLE_ASSIGN}, got {role_assign!r}")
-        if init not in ("mat", "mat_all", "torch"):
-            raise ValueError(f"init must be 'mat', 'mat_all' or 'torch', got {init!r}")
+        if init not in ("mat", "torch"):
+            raise ValueError(f"init must be 'mat' or 'torch', got {init!r}")
+        if tokens not in TOKEN_MODES:
+            raise ValueError(f"tokens must be one of {TOKEN_MODES}, got {tokens!r}")
+        if tokens == "agent_role" and roles == "none":
+            raise ValueError("tokens='agent_role' needs role vectors: use tokens='agent' with roles='none'")
+        if order_lr_scale <= 0:
+            raise ValueError(f"order_lr_scale must be > 0, got {order_lr_scale}")
+        self.tokens = tokens
+        self.order_lr_scale = float(order_lr_scale)
         self.init = init
         self.std_bound = std_bound
         self.n_embd, self.n_head, self.n_block = n_embd, n_head, n_block
@@ -237,16 +266,46 @@ class RPMATPolicy(ActorCriticPolicy):
             role_dim = self.n_agents if self.role_mode == "agent_id" else self.n_roles
             self.scorer = ObservationScorer(self.n_embd) if self.role_mode == "none" else RGCA(role_dim, self.n_embd)
         self.decoder = OrderedDecoder(
-            self.act_dim, self.discrete, self.n_embd, self.n_head, self.n_block, self.log_std_init, self.std_bound
+            self.act_dim, self.discrete, self.n_embd, self.n_head, self.n_block, self.log_std_init, self.std_bound,
+            who_dim=self.who_dim,
         )
         if self.init == "mat":  # MAT's modules as MAT: near-zero actions at the start
             mat_init_(self.encoder)
             mat_init_(self.decoder)
-        elif self.init == "mat_all":
-            mat_init_(self)
-        self.optimizer = self.optimizer_class(  # type: ignore[call-arg]
-            self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
-        )
+        self._make_optimizer(lr_schedule(1))
+
+    @property
+    def who_dim(self) -> int:
+        """Size of the identity features a decoder token carries (``tokens``): 0, ``n_embd`` or more."""
+        if self.tokens == "action":
+            return 0
+        if self.tokens == "agent":
+            return self.n_embd
+        return self.n_embd + (self.n_agents if self.role_mode == "agent_id" else self.n_roles)
+
+    def _make_optimizer(self, lr: float) -> None:
+        """The optimizer, with what only makes the order (scorer, role encoder) in its own parameter
+        group at ``order_lr_scale`` times the learning rate (the group's ``lr_scale``; RPMAT's
+        learning-rate updates apply it)."""
+        order_modules = [m for m in (self.scorer, self.role_encoder) if m is not None]
+        order_ids = {id(p) for m in order_modules for p in m.parameters()}
+        main = [p for p in self.parameters() if id(p) not in order_ids]
+        groups: list[dict[str, Any]] = [{"params": main, "lr_scale": 1.0}]
+        if order_ids:
+            order_params = [p for m in order_modules for p in m.parameters()]
+            groups.append({"params": order_params, "lr": lr * self.order_lr_scale, "lr_scale": self.order_lr_scale})
+        self.optimizer = self.optimizer_class(groups, lr=lr, **self.optimizer_kwargs)  # type: ignore[call-arg]
+
+    def load_state_dict(self, state_dict: Any, strict: bool = True, assign: bool = False) -> Any:
+        """Load weights; a policy saved with action-only decoder tokens refuses in one line."""
+        saved_decoder = any(str(key).startswith("decoder.") for key in state_dict)
+        if self.decoder.who_embed is not None and saved_decoder and "decoder.who_embed.weight" not in state_dict:
+            raise ValueError(
+                "this checkpoint's decoder has action-only tokens (saved before tokens carried the acting "
+                "agent); load it with policy_kwargs tokens='action' "
+                "(RPMAT.load(path, custom_objects={'policy_kwargs': {..., 'tokens': 'action'}})) or retrain"
+            )
+        return super().load_state_dict(state_dict, strict=strict, assign=assign)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -257,9 +316,10 @@ class RPMATPolicy(ActorCriticPolicy):
         data.update(
             n_embd=self.n_embd, n_head=self.n_head, n_block=self.n_block, order=self.order_mode,
             roles=self.role_mode, n_roles=self.n_roles, role_hidden=self.role_hidden,
-            history_len=self.history_len, role_memory=self.role_memory, gumbel_tau=self.gumbel_tau,
-            score_scale=self.score_scale, score_form=self.score_form, role_assign=self.role_assign,
-            encoder_rank_grad=self.encoder_rank_grad, sample_when_greedy=self.sample_when_greedy,
+            history_len=self.history_len, role_memory=self.role_memory, tokens=self.tokens,
+            gumbel_tau=self.gumbel_tau, score_scale=self.score_scale, score_form=self.score_form,
+            role_assign=self.role_assign, encoder_rank_grad=self.encoder_rank_grad,
+            order_lr_scale=self.order_lr_scale, sample_when_greedy=self.sample_when_greedy,
             init=self.init, std_bound=self.std_bound,
         )
         return data
@@ -322,13 +382,15 @@ class RPMATPolicy(ActorCriticPolicy):
         hard = self.role_assign == "hard"
         return self.role_encoder.assign(role.logits, role_noise, hard), role, role_noise
 
-    def _order_distribution(self, scores: th.Tensor | None, batch: int, like: th.Tensor) -> PlackettLuce | None:
+    def _order_distribution(self, scores: th.Tensor | None, alive: th.Tensor) -> PlackettLuce | None:
+        """Plackett-Luce over the living agents (the dead after them), ``None`` for a fixed order."""
         if self.order_mode == "fixed":
             return None
+        living = alive > 0.5
         if self.order_mode == "random":
-            return PlackettLuce(like.new_zeros(batch, self.n_agents))  # uniform over orders
+            return PlackettLuce(alive.new_zeros(alive.shape), living)  # uniform over the living's orders
         assert scores is not None
-        return PlackettLuce(self.order_logits(scores))  # Eq 11
+        return PlackettLuce(self.order_logits(scores), living)  # Eq 11
 
     def order_logits(self, scores: th.Tensor) -> th.Tensor:
         """The Plackett-Luce logits of priority scores ``S`` ``(batch, n)`` (``score_form``, ``score_scale``)."""
@@ -344,7 +406,7 @@ class RPMATPolicy(ActorCriticPolicy):
         g, role, role_noise = self._role_vectors(obs, memory, role_noise, sample)
         if self.scorer is None:
             return o_hat, values, g, role, role_noise, None
-        raw = self.scorer(g, o_hat if self.encoder_rank_grad else o_hat.detach())  # (batch, n)
+        raw = self.scorer(g, o_hat if self.encoder_rank_grad else o_hat.detach(), obs["alive"])  # (batch, n)
         scores = priority_scores(raw, self.score_form)
         return o_hat, values, g, role, role_noise, scores
 
@@ -364,9 +426,9 @@ class RPMATPolicy(ActorCriticPolicy):
 
     def _act(self, obs: TensorDict, memory: RoleMemory | None, deterministic: bool) -> ActOutput:
         sample_roles = not deterministic or "roles" in self.sample_when_greedy
-        o_hat, values, g, _, role_noise, scores = self._encode(obs, memory, None, sample_roles)
+        o_hat, values, g, role, role_noise, scores = self._encode(obs, memory, None, sample_roles)
         batch = o_hat.shape[0]
-        dist = self._order_distribution(scores, batch, o_hat)
+        dist = self._order_distribution(scores, obs["alive"])
         if dist is None:
             order = self._fixed_order(batch, o_hat.device)
             order_log_prob = o_hat.new_zeros(batch)
@@ -374,11 +436,22 @@ class RPMATPolicy(ActorCriticPolicy):
             greedy_order = deterministic and self.order_mode != "random" and "order" not in self.sample_when_greedy
             order = dist.get_order(greedy_order)
             order_log_prob = dist.log_prob(order)
-        decoded = self.decoder.generate(o_hat, order, obs["action_mask"], deterministic)
+        ident = self._identities(o_hat, g)
+        decoded = self.decoder.generate(o_hat, order, obs["action_mask"], deterministic, ident=ident)
+        role_probs = None if role is None else th.softmax(role.logits, dim=-1)
         return ActOutput(
             decoded.actions, decoded.log_prob, self.value_norm.denormalize(values), order,
-            order_log_prob, role_noise, scores, g,
+            order_log_prob, role_noise, scores, g, role_probs,
         )
+
+    def _identities(self, o_hat: th.Tensor, g: th.Tensor | None) -> th.Tensor | None:
+        """What each decoder token says of the agent that acted (``tokens``), agent-indexed."""
+        if self.tokens == "action":
+            return None
+        if self.tokens == "agent":
+            return o_hat
+        assert g is not None  # "agent_role" needs roles (checked at construction)
+        return th.cat([o_hat, g.to(o_hat.dtype)], dim=-1)
 
     def evaluate(
         self,
@@ -400,16 +473,17 @@ class RPMATPolicy(ActorCriticPolicy):
             without a graph (RPMAT with ``order_ent_coef=0``; for n = 8 its backward was ~1 ms of a
             minibatch of 100)
         """
-        o_hat, values, _, role, _, scores = self._encode(obs, memory, role_noise, sample=False)
-        log_prob, entropy = self.decoder.evaluate(o_hat, order, actions, obs["action_mask"])
-        dist = self._order_distribution(scores, o_hat.shape[0], o_hat)
+        o_hat, values, g, role, _, scores = self._encode(obs, memory, role_noise, sample=False)
+        log_prob, entropy = self.decoder.evaluate(o_hat, order, actions, obs["action_mask"], self._identities(o_hat, g))
+        dist = self._order_distribution(scores, obs["alive"])
         if dist is None:
-            order_log_prob = order_entropy = o_hat.new_zeros(o_hat.shape[0])
+            order_log_prob = order_entropy = max_entropy = o_hat.new_zeros(o_hat.shape[0])
         else:
             order_log_prob = dist.log_prob(order)
             with th.set_grad_enabled(th.is_grad_enabled() and order_entropy_grad):
                 order_entropy = dist.entropy(order)
-        return EvalOutput(values, log_prob, entropy, order_log_prob, order_entropy, role, scores)
+            max_entropy = dist.max_entropy()
+        return EvalOutput(values, log_prob, entropy, order_log_prob, order_entropy, max_entropy, role, scores)
 
     @th.no_grad()
     def agent_values(self, obs: TensorDict) -> th.Tensor:

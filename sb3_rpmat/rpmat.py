@@ -4,7 +4,7 @@ The total loss (Eq 15) per minibatch is::
 
     L = L_dec + vf_coef * L_enc - ent_coef * H(actions) - order_ent_coef * H(order)
         + rank_coef * L_rank + distinct_coef * L_distinct + consist_coef * L_consist
-        + balance_coef * L_balance
+        + balance_coef * L_balance - role_info_coef * I(role; agent-step)
 
 * ``L_dec`` (Eq 4): PPO clip with one ratio *per agent*, each agent's action re-scored in the
   stored order with its predecessors' stored actions, and that agent's GAE advantage;
@@ -13,7 +13,14 @@ The total loss (Eq 15) per minibatch is::
   with the global advantage (mean over alive agents of their normalised advantages);
 * ``L_distinct`` / ``L_consist`` (Eq 6, 7, 14): the role encoder's regularisers (Eq 6 in the
   ``distinct_form`` chosen, Eq 7 over alive agents), and ``L_balance``: the batch's role usage
-  against uniform usage (:mod:`sb3_rpmat.nn.role_encoder`).
+  against uniform usage (:mod:`sb3_rpmat.nn.role_encoder`); ``I``: the mutual information between
+  the role and the alive agent-step under the noise-free role distributions, ``H(E p) - E H(p)``,
+  which Gumbel noise cannot raise (constant logits give 0).
+
+With ``order_entropy_target`` the order's entropy bonus weight ``order_ent_coef`` is learned, as
+SAC learns its temperature: after each update ``log(order_ent_coef)`` moves by the gap between the
+target share of ``log m!`` (``m`` living agents) and the share averaged over the update's
+minibatches, so the bonus holds the orders from collapsing below the target and vanishes above it.
 
 Presets (MAT, PMAT, ablations) switch terms off through the policy: a fixed or uniformly random
 order has no rank loss, a policy without a role encoder has no role losses.
@@ -24,6 +31,7 @@ The rollout loop (``collect_rollouts``, storing the sampled order and the role m
 
 from __future__ import annotations
 
+import math
 from typing import Any, ClassVar, cast
 
 import numpy as np
@@ -38,7 +46,7 @@ from stable_baselines3.common.utils import explained_variance, obs_as_tensor
 from sb3_rpmat.buffers import RPMATRolloutBuffer, RPMATRolloutSamples
 from sb3_rpmat.common.kernels import native_kernels
 from sb3_rpmat.common.spaces import alive_mean
-from sb3_rpmat.nn.role_encoder import DISTINCT_FORMS
+from sb3_rpmat.nn.role_encoder import DISTINCT_FORMS, role_information
 from sb3_rpmat.policies import RPMATPolicy, TensorDict
 from sb3_rpmat.role_memory import RoleMemory
 from sb3_rpmat.rollout import RolloutMixin
@@ -62,7 +70,12 @@ class RPMAT(RolloutMixin, PPO):
     :param consist_coef: ``lambda_consist`` (Eq 14), weight of the temporal-consistency loss (Eq 7)
     :param balance_coef: weight of the role-usage balance loss, ``KL(mean role distribution ||
         uniform)`` over the minibatch's alive agent-steps
-    :param order_ent_coef: weight of the order entropy bonus
+    :param order_ent_coef: weight of the order entropy bonus (with ``order_entropy_target``: its
+        starting value, 0 meaning 1e-3)
+    :param order_entropy_target: a share of ``log m!`` that the order's entropy is held above by a
+        learned ``order_ent_coef`` (module docstring); ``None``: a fixed ``order_ent_coef``
+    :param role_info_coef: weight of the role information bonus ``I = H(E p) - E H(p)`` over the
+        minibatch's alive agent-steps, ``p`` the noise-free role distribution
     :param clip_range_rank: clip range of the rank ratio, one ratio over the whole order
         (``None``: same as ``clip_range``)
     :param rank_advantage: the advantage of Eq 13, one per step: ``"centred"`` (default): the
@@ -75,21 +88,16 @@ class RPMAT(RolloutMixin, PPO):
         entropy bonus: measured on SMAX 3s5z_vs_3s6z (``"raw"``), the scores fell into the
         sigmoid's flat end (mean 0.001) and the orders stayed uniform for 1M steps. Where every
         agent stays alive (MaMuJoCo) the mean is already 0 and the two agree.
-    :param normalize_values: train the value head on running-normalised targets (MAT's ValueNorm)
-    :param value_norm_update: when the value normaliser takes in returns: ``"minibatch"`` (MAT:
+    :param normalize_values: train the value head on running-normalised targets (MAT's ValueNorm:
         each minibatch's returns update the statistics right before they normalise that
-        minibatch's targets, so the first update already trains on normalised returns) or
-        ``"rollout"`` (once, after all epochs: the first rollout trains on raw returns)
+        minibatch's targets)
     :param huber_delta: Huber loss threshold for the value loss (``None``: squared error)
-    :param overlap_rollout: with a ``BatchedSubprocVecEnv`` of several env groups, act for one
-        group's envs while the others step (same transitions, less waiting)
 
-    The loss weights' defaults (``rank_coef``, ``distinct_coef``, ``consist_coef``,
-    ``order_ent_coef``) are the ``rpmat`` preset's (``hyperparams/rpmat.yml``). The PPO settings'
-    defaults (learning rate 5e-4, ``n_steps`` 256, ``batch_size`` 256, clip 0.2, entropy 0.01)
-    are MAT's discrete-action settings with PPO's usual clip, a starting point for a new env; the
-    presets' files set each benchmark's own (``hyperparams/transformer.yml``: MAT's MA-MuJoCo
-    settings by default, lr 5e-5, 500 steps, minibatches of 100, clip 0.05, entropy 0.001).
+    Every default is the ``rpmat`` preset's default section (``hyperparams/rpmat.yml`` over
+    ``hyperparams/transformer.yml``: MAT's MA-MuJoCo settings), so ``RPMAT("MultiInputPolicy",
+    env)`` trains what ``make_model("rpmat", env)`` does; the presets' per-env sections set each
+    benchmark's own. With a ``BatchedSubprocVecEnv`` of several env groups the policy acts for one
+    group's envs while the others step (same transitions, less waiting).
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -98,21 +106,23 @@ class RPMAT(RolloutMixin, PPO):
     }
     policy: RPMATPolicy
     rollout_buffer: RPMATRolloutBuffer
+    #: compute :attr:`first_minibatch_deviation` in :meth:`train` (off by default: it costs a little per update)
+    measure_first_minibatch: ClassVar[bool] = False
 
     def __init__(
         self,
         policy: str | type[RPMATPolicy],
         env: GymEnv | str,
-        learning_rate: float | Schedule = 5e-4,
-        n_steps: int = 256,
-        batch_size: int = 256,
+        learning_rate: float | Schedule = 5e-5,
+        n_steps: int = 500,
+        batch_size: int = 100,
         n_epochs: int = 10,
         gamma: float = 0.99,
         gae_lambda: float = 0.95,
-        clip_range: float | Schedule = 0.2,
+        clip_range: float | Schedule = 0.05,
         clip_range_vf: float | Schedule | None = None,
         normalize_advantage: bool = True,
-        ent_coef: float = 0.01,
+        ent_coef: float = 0.001,
         vf_coef: float = 1.0,
         max_grad_norm: float = 0.5,
         rank_coef: float = 1.0,
@@ -121,17 +131,17 @@ class RPMAT(RolloutMixin, PPO):
         balance_coef: float = 0.01,
         distinct_form: str = "paper",
         order_ent_coef: float = 0.0,
+        order_entropy_target: float | None = 0.5,
+        role_info_coef: float = 0.0,
         clip_range_rank: float | None = 0.2,
         rank_advantage: str = "centred",
         normalize_values: bool = True,
-        value_norm_update: str = "minibatch",
         huber_delta: float | None = 10.0,
-        overlap_rollout: bool = True,
         **kwargs: Any,
     ) -> None:
         for name, value in (("rank_coef", rank_coef), ("distinct_coef", distinct_coef),
                             ("consist_coef", consist_coef), ("balance_coef", balance_coef),
-                            ("order_ent_coef", order_ent_coef)):
+                            ("order_ent_coef", order_ent_coef), ("role_info_coef", role_info_coef)):
             if value < 0:
                 raise ValueError(f"{name} must be >= 0, got {value}")
         if distinct_form not in DISTINCT_FORMS:
@@ -145,17 +155,20 @@ class RPMAT(RolloutMixin, PPO):
         self.consist_coef = consist_coef
         self.balance_coef = balance_coef
         self.distinct_form = distinct_form
+        if order_entropy_target is not None and not 0.0 < order_entropy_target < 1.0:
+            raise ValueError(f"order_entropy_target is a share of log n!, in (0, 1), got {order_entropy_target}")
+        self.order_entropy_target = order_entropy_target
+        if order_entropy_target is not None and order_ent_coef == 0:
+            order_ent_coef = 1e-3
         self.order_ent_coef = order_ent_coef
+        self.role_info_coef = role_info_coef
         self.clip_range_rank = clip_range_rank
         self.rank_advantage = rank_advantage
-        if value_norm_update not in ("minibatch", "rollout"):
-            raise ValueError(f"value_norm_update must be 'minibatch' or 'rollout', got {value_norm_update!r}")
         self.normalize_values = normalize_values
-        self.value_norm_update = value_norm_update
         self.huber_delta = huber_delta
-        self.overlap_rollout = overlap_rollout
         self._role_memory: RoleMemory | None = None  # what the policy's role encoder carries between steps
-        #: max |ratio - 1| (and |value change|) on the first minibatch of the last train() call
+        #: max |ratio - 1| (and |value change|) on the first minibatch of the last train() call, where
+        #: :attr:`measure_first_minibatch` asks for it (the tests do: acting and training must agree)
         self.first_minibatch_deviation: dict[str, float] = {}
         super().__init__(
             policy, env, learning_rate=learning_rate, n_steps=n_steps, batch_size=batch_size,
@@ -287,6 +300,10 @@ class RPMAT(RolloutMixin, PPO):
             out["order_entropy"] = ev.order_entropy.mean()
             loss = loss + self.rank_coef * out["rank_loss"] - self.order_ent_coef * out["order_entropy"]
             with th.no_grad():
+                ordered = ev.order_max_entropy > 1e-6  # rows with at least two living agents
+                share = ev.order_entropy[ordered] / ev.order_max_entropy[ordered]
+                out["order_entropy_share"] = share.mean() if len(share) else ev.order_entropy.new_tensor(1.0)
+            with th.no_grad():
                 out["order_clip_fraction"] = ((order_ratio - 1).abs() > clip_rank).float().mean()
         if policy.role_encoder is not None and ev.roles is not None:
             # Eq 14: L_Role = lambda_dist * L_distinct + lambda_consist * L_consist, plus the usage balance
@@ -296,6 +313,9 @@ class RPMAT(RolloutMixin, PPO):
             if balance is not None:
                 out["balance_loss"] = balance
                 loss = loss + self.balance_coef * balance
+            if self.role_info_coef:
+                out["role_info"] = role_information(ev.roles.logits, alive)
+                loss = loss - self.role_info_coef * out["role_info"]
         out["loss"] = loss  # Eq 15
         with th.no_grad():
             out["approx_kl"] = (((ratio - 1) - log_ratio) * alive).sum() / n_alive
@@ -308,6 +328,20 @@ class RPMAT(RolloutMixin, PPO):
                 )
                 out["max_value_dev"] = (ev.agent_values - at_rollout).abs().max()
         return out
+
+    def _adapt_order_ent_coef(self, share: float) -> None:
+        """``log(order_ent_coef) += target - share``: up while the orders are sharper than the
+        target, down while they are flatter (kept within [1e-5, 10])."""
+        assert self.order_entropy_target is not None
+        log_coef = math.log(self.order_ent_coef) + (self.order_entropy_target - share)
+        self.order_ent_coef = float(min(max(math.exp(log_coef), 1e-5), 10.0))
+
+    def _update_learning_rate(self, optimizers: Any) -> None:
+        """SB3's update, then each parameter group's ``lr_scale`` (the order's own learning rate)."""
+        super()._update_learning_rate(optimizers)
+        for optimizer in optimizers if isinstance(optimizers, list) else [optimizers]:
+            for group in optimizer.param_groups:
+                group["lr"] = group["lr"] * group.get("lr_scale", 1.0)
 
     def train(self) -> None:
         """Several epochs of minibatch updates on the rollout (Eq 15), with the kernels acting uses."""
@@ -330,12 +364,11 @@ class RPMAT(RolloutMixin, PPO):
         self.first_minibatch_deviation = {}
         continue_training = True
         rollout_stats = policy.value_norm.stats()
-        per_minibatch = self.normalize_values and self.value_norm_update == "minibatch"
         for epoch in range(self.n_epochs):
             for batch in buffer.get(self.batch_size):
-                if per_minibatch:  # MAT: the targets' statistics first, then normalise with them
+                if self.normalize_values:  # MAT: the targets' statistics first, then normalise with them
                     policy.value_norm.update(batch.agent_returns[batch.observations["alive"] > 0.5])
-                first = not self.first_minibatch_deviation
+                first = self.measure_first_minibatch and not self.first_minibatch_deviation
                 losses = self.compute_losses(batch, clip, clip_vf, clip_rank, rollout_stats, deviations=first,
                                              rank_baseline=rank_baseline)
                 if first:
@@ -364,11 +397,12 @@ class RPMAT(RolloutMixin, PPO):
                 break
 
         alive = buffer.observations["alive"] > 0.5
-        if self.normalize_values and self.value_norm_update == "rollout":
-            policy.value_norm.update(th.as_tensor(buffer.agent_returns[alive], device=self.device))
         logs["entropy_loss"] = [-v for v in logs.pop("entropy", [])]
         if self.policy.learns_order:
             logs["rank_baseline"] = [rank_baseline]
+            if self.order_entropy_target is not None and logs.get("order_entropy_share"):
+                self._adapt_order_ent_coef(float(np.mean(logs["order_entropy_share"])))
+            logs["order_ent_coef"] = [self.order_ent_coef]
         for name, values in logs.items():
             self.logger.record(f"train/{name}", float(np.mean(values)))
         self.logger.record(

@@ -17,6 +17,14 @@ from sb3_rpmat.presets import ALGOS
 TRANSFORMER_PRESETS = [name for name, spec in ALGOS.items() if spec.algo.endswith(":RPMAT")]
 
 
+@pytest.fixture
+def first_minibatch_measured(monkeypatch):
+    """RPMAT computes ``first_minibatch_deviation`` in every ``train()`` (acting and training must agree)."""
+    from sb3_rpmat.rpmat import RPMAT
+
+    monkeypatch.setattr(RPMAT, "measure_first_minibatch", True)
+
+
 @pytest.fixture(autouse=True)
 def one_torch_thread():
     """Tiny networks on 2 shared cores: one thread is faster and deterministic."""

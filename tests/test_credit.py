@@ -15,7 +15,7 @@ from scipy.stats import spearmanr
 
 from sb3_rpmat import experiment
 from sb3_rpmat.analysis import credit, credit_report, credit_stats
-from sb3_rpmat.presets import make_model
+from sb3_rpmat.experiment import make_model
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -228,7 +228,9 @@ def test_every_learned_order_preset(algo, tmp_path):
     venv = _game()
     model = make_model(algo, venv, n_steps=8, batch_size=8)
     study = credit.run_credit_study(model, venv, n_episodes=2, deterministic=False, n_draws=2, n_boot=50)
-    low, high = (1, 10) if algo == "pmat" else (0, 1)  # PMAT's scores 9 sigmoid + 1, the paper's sigmoid
+    # PMAT's scores 9 sigmoid + 1, the paper's sigmoid, or unbounded logits (rpmat's default)
+    low, high = {"pmat": (1, 10), "paper": (0, 1)}.get(model.policy.score_form, (-np.inf, np.inf))
+    assert np.isfinite(study.scores).all()
     assert np.all((study.scores > low) & (study.scores < high)) and np.all(study.contributions >= 0)
     assert study.group_by == ("agent" if algo == "pmat" else "role")
     if algo == "rpmat_fix":  # the role vectors are the agent ids

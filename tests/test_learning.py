@@ -48,8 +48,11 @@ class Score:
 def train_and_score(algo: str, reveal: str, steps: int, seed: int = 0) -> Score:
     game = {**GAME, "reveal": reveal}
     venv = DummyVecEnv([lambda: envs.make_env("order_game", **game)] * 16)
-    transformer = get_spec(algo).algo.endswith(":RPMAT")
-    model = make_model(algo, venv, seed=seed, policy_kwargs=TRANSFORMER_KW if transformer else None,
+    spec = get_spec(algo)
+    transformer = spec.algo.endswith(":RPMAT")
+    # score_scale shapes a learned order's logits: only the presets with one take it
+    policy_kwargs = {k: v for k, v in TRANSFORMER_KW.items() if spec.learns_order or k != "score_scale"}
+    model = make_model(algo, venv, seed=seed, policy_kwargs=policy_kwargs if transformer else None,
                        **HYPER, **(TRANSFORMER_HYPER if transformer else {}))
     model.learn(steps)
     eval_env = DummyVecEnv([lambda: envs.make_env("order_game", **game)] * 8)

@@ -122,8 +122,10 @@ def test_consistency_loss_compares_consecutive_steps_role_distributions(memory, 
     role logits of order 1, so the KL is not float noise whatever the initialisation.
     """
     history_len, episode_length = sizes
-    model = _model("rpmat", lambda: make_order_game(episode_length=episode_length), n_steps=12, batch_size=24,
-                   policy_kwargs=dict(history_len=history_len, role_memory=memory))
+    preset = "rpmat_window" if memory == "window" else "rpmat"
+    model = _model(preset, lambda: make_order_game(episode_length=episode_length), n_steps=12, batch_size=24,
+                   policy_kwargs=dict(history_len=history_len))
+    assert model.policy.role_memory == memory
     encoder = model.policy.role_encoder
     th.manual_seed(1)
     with th.no_grad():
@@ -152,12 +154,14 @@ def test_consistency_loss_compares_consecutive_steps_role_distributions(memory, 
 
 
 # ------------------------------------------------------------------------------------- Eq 13
-def _plackett_luce_log_prob(logits: np.ndarray, order: np.ndarray) -> float:
-    """Eq 11 as a product over positions: exp(s_{sigma(k)}) / sum_{m >= k} exp(s_{sigma(m)})."""
+def _plackett_luce_log_prob(logits: np.ndarray, order: np.ndarray, alive: np.ndarray | None = None) -> float:
+    """Eq 11 as a product over positions: exp(s_{sigma(k)}) / sum_{m >= k} exp(s_{sigma(m)}), over
+    the living agents only (the dead act after them, with no factor)."""
+    living = [i for i in order if alive is None or alive[i] > 0]
     total = 0.0
-    for k in range(len(order)):
-        rest = logits[order[k:]]
-        total += logits[order[k]] - math.log(np.exp(rest).sum())
+    for k in range(len(living)):
+        rest = logits[living[k:]]
+        total += logits[living[k]] - math.log(np.exp(rest).sum())
     return total
 
 
@@ -181,11 +185,11 @@ def test_rank_loss_eq13_by_hand(preset):
     scores = ev.scores.double().numpy()  # Eq 11's weights: exp(3 S), or S ** 3 with PMAT's form
     logits = 3.0 * (np.log(scores) if policy.score_form == "pmat" else scores)
     orders = batch.orders.numpy()
-    new_log_prob = np.array([_plackett_luce_log_prob(logits[i], orders[i]) for i in range(size)])
+    alive = batch.observations["alive"].numpy()
+    new_log_prob = np.array([_plackett_luce_log_prob(logits[i], orders[i], alive[i]) for i in range(size)])
     np.testing.assert_allclose(ev.order_log_prob.double().numpy(), new_log_prob, atol=1e-5)
 
     ratio = np.resize([0.5, 0.9, 1.0, 1.2, 1.6, 0.7, 1.3, 0.95, 0.76, 1.1], size)
-    alive = batch.observations["alive"].numpy()
     assert (alive == 0).any() and (alive.sum(-1) >= 1).all()
     rng = np.random.default_rng(0)
     advantages = np.where(alive > 0, rng.normal(0.0, 1.0, alive.shape), 1000.0)
@@ -282,7 +286,8 @@ def test_rank_loss_step_moves_the_stored_orders_probability_with_the_advantage(p
     batch = batch._replace(agent_advantages=th.full_like(batch.agent_advantages, sign))
     np.testing.assert_allclose(_order_log_prob(model.policy, batch).numpy(), batch.old_order_log_probs.numpy(),
                                atol=1e-5)  # the ratio starts at 1: inside the clip range
-    for row in range(4):
+    choices = (batch.observations["alive"] > 0.5).sum(-1) >= 2  # a lone living agent's order is no choice
+    for row in th.nonzero(choices).flatten()[:4].tolist():
         change = _rank_step(model, _rows(batch, slice(row, row + 1)))
         assert sign * float(change[0]) > 0, row
     assert sign * float(_rank_step(model, batch).mean()) > 0

@@ -20,7 +20,8 @@ from sb3_rpmat import RPMAT, make_model
 from sb3_rpmat.common.batched_subproc import BatchedSubprocVecEnv
 from sb3_rpmat.role_memory import RecurrentMemory, WindowMemory
 
-pytestmark = pytest.mark.filterwarnings("ignore:os.fork\\(\\) was called:RuntimeWarning")
+pytestmark = [pytest.mark.filterwarnings("ignore:os.fork\\(\\) was called:RuntimeWarning"),
+              pytest.mark.usefixtures("first_minibatch_measured")]  # the tests read first_minibatch_deviation
 MEMORY_PRESETS = ["rpmat_window", "rpmat"]
 TOL = 1e-5
 # PyTorch's init, not MAT's: MAT's small output gains make the scores nearly independent of the
@@ -105,21 +106,17 @@ def test_episodes_longer_than_the_window_across_rollout_boundaries_replay_exactl
 
 def test_value_normaliser_takes_each_minibatch_before_normalising_it(monkeypatch: pytest.MonkeyPatch) -> None:
     """MAT's timing: the first minibatch's targets are already normalised with its own returns."""
-    counts: dict[str, list[float]] = {"minibatch": [], "rollout": []}
-    for timing in counts:
-        model = make_model("mat", DummyVecEnv([make_order_game] * 2), seed=0, n_steps=16, batch_size=8,
-                           n_epochs=2, value_norm_update=timing, policy_kwargs=dict(n_embd=16))
-        compute = model.compute_losses
+    counts: list[float] = []
+    model = make_model("mat", DummyVecEnv([make_order_game] * 2), seed=0, n_steps=16, batch_size=8,
+                       n_epochs=2, policy_kwargs=dict(n_embd=16))
+    compute = model.compute_losses
 
-        def spy(*args, _compute=compute, _model=model, _timing=timing, **kwargs):
-            counts[_timing].append(float(_model.policy.value_norm.count))
-            return _compute(*args, **kwargs)
+    def spy(*args, **kwargs):
+        counts.append(float(model.policy.value_norm.count))
+        return compute(*args, **kwargs)
 
-        monkeypatch.setattr(model, "compute_losses", spy)
-        model.learn(32)
-        assert max(model.first_minibatch_deviation.values()) <= TOL
+    monkeypatch.setattr(model, "compute_losses", spy)
+    model.learn(32)
+    assert max(model.first_minibatch_deviation.values()) <= TOL
     # 3 alive agents x 8 samples per minibatch, 4 minibatches per epoch, 2 epochs
-    assert counts["minibatch"] == [24.0 * (k + 1) for k in range(8)]
-    assert counts["rollout"] == [0.0] * 8  # the old timing: the first rollout trained on raw returns
-    with pytest.raises(ValueError, match="value_norm_update"):
-        make_model("mat", DummyVecEnv([make_order_game]), value_norm_update="epoch")
+    assert counts == [24.0 * (k + 1) for k in range(8)]

@@ -4,6 +4,7 @@ inside it, the buffer's chunk layout, checkpoints."""
 
 from __future__ import annotations
 
+import inspect
 from functools import partial
 
 import numpy as np
@@ -15,9 +16,12 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import DummyVecEnv
 from test_rpmat import _episode_actions, _grad_norm, small_model
 
-from sb3_rpmat import RPMAT, make_model
+from sb3_rpmat import RPMAT, RPMATPolicy, make_model
+from sb3_rpmat.common.errors import PresetKeyError
 from sb3_rpmat.nn.role_encoder import RoleEncoder
 from sb3_rpmat.role_memory import ChunkBatch, RecurrentMemory, RecurrentStore, WindowMemory
+
+pytestmark = pytest.mark.usefixtures("first_minibatch_measured")  # the tests read first_minibatch_deviation
 
 
 @pytest.mark.parametrize("env_kind", ["discrete", "continuous"])
@@ -251,17 +255,14 @@ def test_checkpoint_keeps_the_memory_mode(tmp_path):
 
 def test_unknown_memory_is_refused():
     with pytest.raises(ValueError, match="role_memory must be one of"):
+        RPMAT("RPMATPolicy", DummyVecEnv([make_order_game]), policy_kwargs=dict(role_memory="lstm"))
+    with pytest.raises(PresetKeyError, match="'role_memory' is what makes the preset 'rpmat'"):
         small_model("rpmat", policy_kwargs=dict(role_memory="lstm"))
 
 
-def test_presets_name_their_memory_and_older_checkpoints_keep_theirs(tmp_path):
-    """``rpmat`` trains the recurrent memory, ``rpmat_window`` the window. A checkpoint saved before
-    the switch has no ``role_memory`` in its policy kwargs: it loads with the window memory it was
-    trained with."""
+def test_presets_name_their_memory_and_the_policy_defaults_to_rpmats():
+    """``rpmat`` trains the recurrent memory, ``rpmat_window`` the window; ``RPMATPolicy``'s own
+    default is the ``rpmat`` preset's."""
     kinds = {name: small_model(name).policy.role_memory for name in ("rpmat", "rpmat_window")}
     assert kinds == {"rpmat": "recurrent", "rpmat_window": "window"}
-    old = small_model("rpmat", policy_kwargs=dict(role_memory="window"))
-    old.policy_kwargs.pop("role_memory")  # what an older rpmat zip stored
-    old.save(tmp_path / "old.zip")
-    loaded = RPMAT.load(tmp_path / "old.zip")
-    assert loaded.policy.role_memory == "window"
+    assert inspect.signature(RPMATPolicy.__init__).parameters["role_memory"].default == "recurrent"

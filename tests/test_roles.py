@@ -26,6 +26,8 @@ from sb3_rpmat.analysis.liveness import (
 from sb3_rpmat.experiment.hyperparams import load_hyperparams
 from sb3_rpmat.nn.role_encoder import UNIFORMITY_T, RoleEncoder, RoleOutput
 
+pytestmark = pytest.mark.usefixtures("first_minibatch_measured")  # the tests read first_minibatch_deviation
+
 SMALL = dict(n_steps=16, batch_size=32, n_epochs=1, learning_rate=1e-3)
 SMALL_POLICY = dict(n_embd=32, history_len=4)
 
@@ -139,7 +141,8 @@ def _small(preset: str = "rpmat", env_kind: str = "discrete", **kwargs):
     ("rpmat_fix", dict(score_form="pmat")),
 ])
 def test_first_minibatch_ratios_are_one_with_the_new_options(preset, policy_kwargs, env_kind):
-    model = _small(preset, env_kind, policy_kwargs=policy_kwargs, distinct_form="paper", balance_coef=0.1)
+    role_losses = dict(distinct_form="paper", balance_coef=0.1) if preset in ("rpmat", "rpmat_window") else {}
+    model = _small(preset, env_kind, policy_kwargs=policy_kwargs, **role_losses)
     model.learn(32)
     assert max(model.first_minibatch_deviation.values()) <= 1e-5, model.first_minibatch_deviation
 
@@ -201,7 +204,7 @@ def test_new_options_round_trip_through_save_and_load(tmp_path):
     loaded = RPMAT.load(path, device="cpu")
     assert (loaded.distinct_form, loaded.balance_coef, loaded.clip_range_rank) == ("uniformity", 0.3, 0.15)
     defaults = RPMAT.load(_save_default(tmp_path), device="cpu")
-    assert (defaults.policy.score_form, defaults.policy.role_assign) == ("paper", "soft")
+    assert (defaults.policy.score_form, defaults.policy.role_assign) == ("logit", "soft")
     assert (defaults.distinct_form, defaults.clip_range_rank) == ("paper", 0.2)
 
 

@@ -3,9 +3,7 @@ gradient paths, save/load, determinism and per-agent GAE."""
 
 from __future__ import annotations
 
-import sys
 from functools import partial
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,11 +16,11 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_rpmat import RPMAT, make_model
 from sb3_rpmat.nn.decoder import OrderedDecoder, from_order, to_order
+from sb3_rpmat.nn.recompute import generate_recomputed
 from sb3_rpmat.nn.role_encoder import RoleEncoder
 from sb3_rpmat.role_memory import WindowBatch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from benchmarks.recompute import generate_recomputed  # noqa: E402  (MAT-style decoding, the reference)
+pytestmark = pytest.mark.usefixtures("first_minibatch_measured")  # the tests read first_minibatch_deviation
 
 SMALL = dict(n_steps=16, batch_size=32, n_epochs=2, learning_rate=1e-3)
 SMALL_POLICY = dict(n_embd=32, history_len=4)

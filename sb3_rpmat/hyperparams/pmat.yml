@@ -11,3 +11,4 @@ inherit: transformer
 default:
   rank_coef: 1.0e-4
   order_ent_coef: 0.0
+  order_entropy_target: null  # PMAT has no order entropy term

@@ -64,12 +64,10 @@ spread:
   ent_coef: 0.01
 
 # The order game is a one-shot game per step: discount 0, so every step is its own bandit
-# problem (summed returns stalled at the order-blind value: docs/order_game.md). 16 envs x 32 steps
-# = 512 games per update in minibatches of 128, lr 3e-4: measured with n=2 (docs/order_game.md).
-# Once the team is always right every advantage is ~0, and normalising advantages (and value
-# targets, whose variance then shrinks) blew float noise up to unit scale: runs that had reached
-# reward 1 collapsed to ~0.5 within a few updates. Without both normalisations they stayed at 1.
-# Plackett-Luce logits = 5 x scores.
+# problem (docs/order_game.md). 16 envs x 32 steps = 512 games per update in minibatches of 128,
+# lr 3e-4. No advantage or value-target normalisation: once the team is always right every
+# advantage is ~0, and normalising would scale float noise up to unit size. Plackett-Luce
+# logits = 5 x scores. Measurements: docs/results.md, "Why the presets' settings are what they are".
 order_game:
   n_timesteps: 2.0e5
   n_envs: 16
@@ -107,10 +105,9 @@ grf_pass_shoot: *discrete_long
 # SMAX (every smax_ map): MAT's SMAC rollout, 32 envs x 100 steps = 3200 samples per update, lr
 # 5e-4, 5 epochs, entropy 0.01, ValueNorm + Huber 10 (the default section's normalize_values and
 # huber_delta), raw observations; but 4 minibatches of 800 per epoch and clip 0.2, not MAT's one
-# minibatch and clip 0.05. On SMAX 2s3z at 300k (seeds 0-2, docs/results.md "SMAX 2s3z"), mat's
-# win rate went from 0.740 +- 0.023 (MAT's layout) to 0.996 +- 0.006, reaching 0.8 at 125k instead
-# of 242k, at about the same cost per env step; clip 0.2 alone gave 0.729 +- 0.144. The envs step
-# as one batched JAX state (--vec-env auto). The paper trains 3s5z_vs_3s6z for 10M steps (-n 1e7).
+# minibatch and clip 0.05 (the measurements: docs/results.md, "Why the presets' settings are what
+# they are"). The envs step as one batched JAX state (--vec-env auto). The paper trains
+# 3s5z_vs_3s6z for 10M steps (-n 1e7).
 "smax_*":
   n_timesteps: 5.0e6
   n_envs: 32

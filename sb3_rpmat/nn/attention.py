@@ -69,14 +69,25 @@ class MultiHeadAttention(nn.Module):
         """Queries for every position at once: ``(batch, length, query_dim)`` -> heads."""
         return self._heads(self.query(query_in))
 
-    def forward(self, query_in: th.Tensor, kv_in: th.Tensor, causal: bool = False) -> th.Tensor:
+    def forward(
+        self, query_in: th.Tensor, kv_in: th.Tensor, causal: bool = False, key_mask: th.Tensor | None = None
+    ) -> th.Tensor:
         """:param query_in: ``(batch, Lq, query_dim)``; :param kv_in: ``(batch, Lk, kv_dim)``.
 
+        :param key_mask: ``(batch, Lk)`` bool, the keys that may be attended to (``None``: all; a
+            row with none attends to all, so that it stays finite); not with ``causal``
         :return: ``(batch, Lq, n_embd)``
         """
         q = self.project_queries(query_in)
         k, v = self._split_kv(kv_in)
-        out = F.scaled_dot_product_attention(q, k, v, is_causal=causal)
+        attn_mask = None
+        if key_mask is not None:
+            if causal:
+                raise ValueError("key_mask and causal attention together are not supported")
+            key_mask = key_mask.bool()
+            key_mask = key_mask | ~key_mask.any(-1, keepdim=True)
+            attn_mask = key_mask[:, None, None, :]  # (batch, 1, 1, Lk)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, is_causal=causal)
         return self._merge(out)
 
     def _split_kv(self, kv_in: th.Tensor) -> tuple[th.Tensor, th.Tensor]:

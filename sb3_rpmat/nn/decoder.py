@@ -23,6 +23,18 @@ on the sampled actions (cross-attention queries, the start token's features, the
 the log-probabilities) stays outside the per-position loop.
 
 Tokens have ``action_dim + 1`` entries: the action (one-hot when discrete) and a start flag.
+That token says *which* actions came before, not *whose*: in a fixed order the position stands in
+for the agent, in a learned or random order nothing does, and two joint actions that swap the
+predecessors' actions and their places give the next agent the same input. With ``who_dim > 0``
+the token at position ``k`` also carries the identity of the agent that took the action, a
+bias-free linear map of that agent's features (``ident``: the policy passes ``o_hat``, and the
+role vector ``g`` for RPMAT) added to the token's embedding::
+
+    x_0 = LN(GELU(W [0, 1]))
+    x_k = LN(GELU(W [a_sigma(k-1), 0])) + P ident_sigma(k-1)        k >= 1
+
+The identities are known before the first position, so cached decoding adds one precomputed
+row per position.
 """
 
 from __future__ import annotations
@@ -40,9 +52,10 @@ from sb3_rpmat.nn.attention import MultiHeadAttention
 from sb3_rpmat.nn.incremental import IncrementalBlock, IncrementalDecoder, StepFn
 from sb3_rpmat.nn.layers import GELULayer, layer_norm_args, mlp
 
-#: ``steps(enc) -> step``: how :meth:`OrderedDecoder.generate` computes each position's output
-#: from the encoder representations ``enc`` ``(batch, n, n_embd)`` in order positions
-StepsFactory = Callable[[th.Tensor], StepFn]
+#: ``steps(enc, who) -> step``: how :meth:`OrderedDecoder.generate` computes each position's output
+#: from the encoder representations ``enc`` ``(batch, n, n_embd)`` and the identity terms ``who``
+#: (``(batch, n, n_embd)`` or ``None``, :meth:`OrderedDecoder.who_terms`), both in order positions
+StepsFactory = Callable[[th.Tensor, "th.Tensor | None"], StepFn]
 
 
 def to_order(x: th.Tensor, order: th.Tensor) -> th.Tensor:
@@ -97,6 +110,8 @@ class OrderedDecoder(nn.Module):
     :param n_block: decoder blocks
     :param log_std_init: initial log-std of the Gaussian
     :param std_bound: bound the Gaussian's std in ``(0, std_bound)`` (MAT: 0.5), ``None``: free log-std
+    :param who_dim: size of the per-agent identity features a token carries (module docstring);
+        0: MAT's action-only tokens
     """
 
     def __init__(
@@ -108,11 +123,17 @@ class OrderedDecoder(nn.Module):
         n_block: int = 1,
         log_std_init: float = -1.0,
         std_bound: float | None = None,
+        who_dim: int = 0,
     ) -> None:
         super().__init__()
+        if who_dim < 0:
+            raise ValueError(f"who_dim must be >= 0, got {who_dim}")
         self.action_dim = action_dim
         self.discrete = discrete
+        self.who_dim = who_dim
         self.token_embed = GELULayer(action_dim + 1, n_embd, bias=False)
+        #: ``P``: the acting agent's identity features -> a term of its action's token (``None``: action-only tokens)
+        self.who_embed = nn.Linear(who_dim, n_embd, bias=False) if who_dim else None
         self.ln_in = nn.LayerNorm(n_embd)
         self.blocks = nn.ModuleList(DecoderBlock(n_embd, n_head) for _ in range(n_block))
         self.head = GELULayer(n_embd, n_embd, norm=True)
@@ -152,10 +173,26 @@ class OrderedDecoder(nn.Module):
         start = self.start_token(tokens.shape[0], tokens).unsqueeze(1)
         return th.cat([start, tokens], dim=1)  # (batch, n, A + 1)
 
+    def who_terms(self, ident: th.Tensor | None) -> th.Tensor | None:
+        """The identity term of each position's token: ``P ident[:, k - 1]``, zero at position 0.
+
+        :param ident: ``(batch, n, who_dim)`` identity features in order positions (``None`` or a
+            decoder without identities: ``None``)
+        :return: ``(batch, n, n_embd)`` or ``None``
+        """
+        if self.who_embed is None or ident is None:
+            return None
+        if ident.shape[-1] != self.who_dim:
+            raise ValueError(f"identity features have size {ident.shape[-1]}, the decoder takes {self.who_dim}")
+        return F.pad(self.who_embed(ident[:, :-1]), (0, 0, 1, 0))  # (batch, n, n_embd)
+
     # passes ------------------------------------------------------------------------------------
-    def features(self, tokens: th.Tensor, enc: th.Tensor) -> th.Tensor:
-        """Full causal pass. :param tokens: ``(batch, L, A+1)``; :param enc: ``(batch, L, n_embd)``."""
+    def features(self, tokens: th.Tensor, enc: th.Tensor, who: th.Tensor | None = None) -> th.Tensor:
+        """Full causal pass. :param tokens: ``(batch, L, A+1)``; :param enc: ``(batch, L, n_embd)``;
+        :param who: ``(batch, L, n_embd)`` identity terms (:meth:`who_terms`) or ``None``."""
         x = self.ln_in(self.token_embed(tokens))
+        if who is not None:
+            x = x + who
         for block in self.blocks:
             x = block(x, enc)
         return self.head(x)
@@ -164,7 +201,8 @@ class OrderedDecoder(nn.Module):
         return self.action_head(features, mask)
 
     def evaluate(
-        self, o_hat: th.Tensor, order: th.Tensor, actions: th.Tensor, mask: th.Tensor | None
+        self, o_hat: th.Tensor, order: th.Tensor, actions: th.Tensor, mask: th.Tensor | None,
+        ident: th.Tensor | None = None,
     ) -> tuple[th.Tensor, th.Tensor]:
         """Teacher-forced log-probs and entropies of stored actions, in the stored order.
 
@@ -172,10 +210,12 @@ class OrderedDecoder(nn.Module):
         :param order: ``(batch, n)``
         :param actions: ``(batch, n)`` or ``(batch, n, A)`` agent-indexed
         :param mask: ``(batch, n, A)`` agent-indexed action mask
+        :param ident: ``(batch, n, who_dim)`` agent-indexed identity features (``who_dim > 0``)
         :return: log-probs and entropies ``(batch, n)``, agent-indexed
         """
         acts = to_order(actions, order)
-        feats = self.features(self.shifted_tokens(acts), to_order(o_hat, order))
+        who = self.who_terms(None if ident is None else to_order(ident, order))
+        feats = self.features(self.shifted_tokens(acts), to_order(o_hat, order), who)
         dist = self.distribution(feats, None if mask is None else to_order(mask, order))
         return from_order(dist.log_prob(acts), order), from_order(dist.entropy(), order)
 
@@ -187,6 +227,7 @@ class OrderedDecoder(nn.Module):
         mask: th.Tensor | None,
         deterministic: bool = False,
         steps: StepsFactory | None = None,
+        ident: th.Tensor | None = None,
     ) -> DecodeOutput:
         """Sample actions position by position in ``order``.
 
@@ -202,13 +243,15 @@ class OrderedDecoder(nn.Module):
         :param steps: how a position's action-head output is computed (``steps(enc) -> step``);
             ``None``: the cached decoding, :meth:`cached_steps`. (``benchmarks/recompute.py``
             passes MAT's full-prefix recompute here.)
+        :param ident: ``(batch, n, who_dim)`` agent-indexed identity features (``who_dim > 0``)
         """
         batch, n, _ = o_hat.shape
         enc = to_order(o_hat, order)  # (batch, n, n_embd) in order positions
+        who = self.who_terms(None if ident is None else to_order(ident, order))
         if mask is not None and bool((mask == 1).all()):
             mask = None
         mask_sorted = None if mask is None else to_order(mask, order)
-        step = (self.cached_steps if steps is None else steps)(enc)
+        step = (self.cached_steps if steps is None else steps)(enc, who)
         sampler = self.action_head.predrawn((batch, n, self.action_dim), mask_sorted, deterministic, enc)
         sample = sampler.sample
         actions: list[th.Tensor] = []
@@ -233,8 +276,9 @@ class OrderedDecoder(nn.Module):
             self.action_head.folded(), self.discrete, batch,
         )
 
-    def cached_steps(self, enc: th.Tensor) -> StepFn:
-        """The step function of cached decoding on ``enc`` ``(batch, n, n_embd)`` (order positions).
+    def cached_steps(self, enc: th.Tensor, who: th.Tensor | None = None) -> StepFn:
+        """The step function of cached decoding on ``enc`` ``(batch, n, n_embd)`` and the identity
+        terms ``who`` (:meth:`who_terms`; order positions).
 
         The weights are refolded at every call, except inside :meth:`fixed_weights` (a rollout),
         where the folded weights and caches of the first call are reused by the calls with the
@@ -249,4 +293,4 @@ class OrderedDecoder(nn.Module):
             state = self.incremental(batch, n, enc)
             if kept is not None:
                 kept[key] = state
-        return state.steps(enc)
+        return state.steps(enc, who)

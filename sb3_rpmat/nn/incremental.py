@@ -123,16 +123,20 @@ class IncrementalDecoder:
         assert self.action_weight is not None
         return self._embed(F.linear(action, self.action_weight))
 
-    def steps(self, enc: th.Tensor) -> StepFn:
-        """The step function for one ``generate`` call on ``enc`` ``(batch, n, n_embd)`` (order positions)."""
+    def steps(self, enc: th.Tensor, who: th.Tensor | None = None) -> StepFn:
+        """The step function for one ``generate`` call on ``enc`` ``(batch, n, n_embd)`` and the
+        tokens' identity terms ``who`` (same shape, or ``None``), both in order positions."""
         for block in self.blocks:
             block.start(enc)
         enc_at = enc.transpose(0, 1).unsqueeze(2).contiguous().unbind(0)  # per position (batch, 1, n_embd)
+        who_at = None if who is None else who.transpose(0, 1).unsqueeze(2).contiguous().unbind(0)
         blocks, start, embed_action = self.blocks, self.start, self.embed_action
         head, head_gelu, head_norm, out = self.head, self.head_gelu, self.head_norm, self.out
 
         def step(k: int, previous: th.Tensor | None) -> th.Tensor:
             x = start if previous is None else embed_action(previous)
+            if who_at is not None and k:
+                x = x + who_at[k]
             for block in blocks:
                 x = block.step(k, x, enc_at[k])
             x = F.layer_norm(F.gelu(F.linear(x, *head), approximate=head_gelu), *head_norm)

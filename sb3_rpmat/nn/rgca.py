@@ -63,12 +63,15 @@ class RGCA(nn.Module):
         self.attn = MultiHeadAttention(role_dim, n_embd, n_embd, n_head)
         self.mlp = mlp(n_embd, 1, n_embd)
 
-    def forward(self, roles: th.Tensor, o_hat: th.Tensor) -> th.Tensor:
+    def forward(self, roles: th.Tensor, o_hat: th.Tensor, alive: th.Tensor | None = None) -> th.Tensor:
         """:param roles: ``(batch, n_agents, role_dim)``; :param o_hat: ``(batch, n_agents, n_embd)``.
 
+        :param alive: ``(batch, n_agents)``: only living agents' observations are keys (``None``: all)
         :return: raw priorities ``x`` (Eq 10 before the sigmoid), ``(batch, n_agents)``
         """
-        att = self.attn(roles, o_hat)  # Eq 8-9, (batch, n_agents, n_embd)
+        living = None if alive is None else alive > 0.5
+        key_mask = None if living is None or bool(living.all()) else living
+        att = self.attn(roles, o_hat, key_mask=key_mask)  # Eq 8-9, (batch, n_agents, n_embd)
         return self.mlp(att + o_hat).squeeze(-1)  # Eq 10's MLP
 
 
@@ -91,6 +94,6 @@ class ObservationScorer(nn.Module):
         self.mlp = nn.Sequential(*layers, nn.Linear(n_embd, 1))
         mat_init_(self)
 
-    def forward(self, roles: th.Tensor | None, o_hat: th.Tensor) -> th.Tensor:
-        """:return: raw priorities ``(batch, n_agents)`` (``roles`` is ignored)."""
+    def forward(self, roles: th.Tensor | None, o_hat: th.Tensor, alive: th.Tensor | None = None) -> th.Tensor:
+        """:return: raw priorities ``(batch, n_agents)`` (``roles`` and ``alive`` are ignored: no attention)."""
         return self.mlp(o_hat).squeeze(-1)

@@ -278,3 +278,24 @@ def _balance(log_p: th.Tensor, alive: th.Tensor | None) -> th.Tensor:
     else:
         mean = (probs * alive.unsqueeze(-1)).sum((0, 1)) / alive.sum().clamp_min(1.0)
     return (mean * mean.log()).sum() + math.log(mean.shape[-1])
+
+
+def role_information(logits: th.Tensor, alive: th.Tensor | None = None) -> th.Tensor:
+    """Mutual information between the role and the agent-step, ``H(E p) - E H(p)`` in nats.
+
+    ``p = softmax(logits)`` is each agent-step's noise-free role distribution, the expectation is
+    over alive agent-steps. It is 0 when every agent-step has the same distribution (constant
+    logits: roles that only the Gumbel noise tells apart) and ``log d`` when each agent-step holds
+    one role with certainty and the roles are used equally.
+
+    :param logits: ``(batch, n, d)`` role logits
+    :param alive: ``(batch, n)`` 1 for alive agents (``None``: all)
+    """
+    log_p = th.log_softmax(logits, dim=-1)
+    probs = log_p.exp()
+    weight = th.ones(logits.shape[:2], dtype=logits.dtype, device=logits.device) if alive is None else alive
+    total = weight.sum().clamp_min(1.0)
+    mean = (probs * weight.unsqueeze(-1)).sum((0, 1)) / total  # (d,)
+    marginal = -(mean * mean.clamp_min(1e-12).log()).sum()
+    conditional = (-(probs * log_p).sum(-1) * weight).sum() / total
+    return marginal - conditional

@@ -2,17 +2,15 @@
 
 The official MAT has no key/value cache: for each agent it runs the full decoder over all
 positions decoded so far and keeps the last one, so generation work grows with n². This module
-keeps that way as the baseline of the speed benchmarks and the reference of the tests (the
-library decodes with the cache only; both give the same numbers up to float rounding):
+keeps that way as the reference that cached decoding is checked against (``tests/test_rpmat.py``)
+and as the baseline of ``benchmarks/generation.py``; the policy decodes with the cache only, and
+both give the same numbers up to float rounding:
 
 * :func:`recomputed_steps` is a step function for :meth:`OrderedDecoder.generate
   <sb3_rpmat.nn.decoder.OrderedDecoder.generate>` (its ``steps`` argument), built from the
   decoder's teacher-forced pass :meth:`~sb3_rpmat.nn.decoder.OrderedDecoder.features`;
 * :func:`generate_recomputed` is ``generate`` with it (same sampling and log-probabilities);
 * :func:`recomputing` makes a policy's ``act`` decode this way inside a ``with`` block.
-
-Importable as ``recompute`` from the benchmark scripts and as ``benchmarks.recompute`` from the
-repository root (the tests).
 """
 
 from __future__ import annotations
@@ -27,10 +25,11 @@ from sb3_rpmat.nn.decoder import DecodeOutput, OrderedDecoder
 from sb3_rpmat.nn.incremental import StepFn
 
 
-def recomputed_steps(decoder: OrderedDecoder, enc: th.Tensor) -> StepFn:
+def recomputed_steps(decoder: OrderedDecoder, enc: th.Tensor, who: th.Tensor | None = None) -> StepFn:
     """MAT-style: the full decoder on the whole prefix ``0..k``, keeping position ``k``.
 
     :param enc: ``(batch, n, n_embd)`` encoder representations in order positions
+    :param who: ``(batch, n, n_embd)`` the tokens' identity terms in order positions, or ``None``
     """
     batch, n, _ = enc.shape
     tokens = enc.new_zeros(batch, n, decoder.action_dim + 1)
@@ -39,7 +38,8 @@ def recomputed_steps(decoder: OrderedDecoder, enc: th.Tensor) -> StepFn:
     def step(k: int, previous: th.Tensor | None) -> th.Tensor:
         if previous is not None:
             tokens[:, k : k + 1] = decoder.action_token(previous)
-        features = decoder.features(tokens[:, : k + 1], enc[:, : k + 1])[:, k : k + 1]
+        prefix_who = None if who is None else who[:, : k + 1]
+        features = decoder.features(tokens[:, : k + 1], enc[:, : k + 1], prefix_who)[:, k : k + 1]
         return decoder.action_head.outputs(features)
 
     return step
@@ -51,9 +51,11 @@ def generate_recomputed(
     order: th.Tensor,
     mask: th.Tensor | None,
     deterministic: bool = False,
+    ident: th.Tensor | None = None,
 ) -> DecodeOutput:
     """:meth:`OrderedDecoder.generate` with the full-prefix recompute instead of the cache."""
-    return OrderedDecoder.generate(decoder, o_hat, order, mask, deterministic, steps=partial(recomputed_steps, decoder))
+    return OrderedDecoder.generate(decoder, o_hat, order, mask, deterministic,
+                                   steps=partial(recomputed_steps, decoder), ident=ident)
 
 
 @contextmanager
