@@ -41,8 +41,7 @@ from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from sb3_rpmat import experiment  # noqa: E402
-from sb3_rpmat.presets import make_model  # noqa: E402
+from sb3_rpmat import experiment, make_model  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "smax_throughput.json"
 #: variant name -> ``--vec-env`` value

@@ -15,8 +15,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 import envs
 from envs.order_game import expected_rewards
 from sb3_rpmat import make_model
-from sb3_rpmat.experiment import evaluate
 from sb3_rpmat.analysis.orders import collect_order_stats
+from sb3_rpmat.experiment import evaluate
 
 
 def evaluate_order_game(model, env_kwargs: dict, episodes: int = 100, seed: int = 123) -> dict[str, float]:

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from envs.order_game import expected_rewards
-from sb3_rpmat.experiment import evaluate, load_run
 from sb3_rpmat.analysis.orders import collect_order_stats, order_follows_the_leader
+from sb3_rpmat.experiment import evaluate, load_run
 
 
 def score_run(run_dir: Path, episodes: int) -> dict[str, float]:

@@ -19,8 +19,7 @@ from pathlib import Path
 import torch as th
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from sb3_rpmat import experiment  # noqa: E402
-from sb3_rpmat.presets import make_model  # noqa: E402
+from sb3_rpmat import experiment, make_model  # noqa: E402
 
 
 def grad_norm(loss: th.Tensor, model: th.nn.Module, module: th.nn.Module) -> float:
