@@ -17,7 +17,7 @@ the shapes of ant8x1 (n = 8 agents, obs 40, state 105, one action dimension).
 * **action generation** for ``--envs`` envs: the official ``TransformerPolicy.get_actions``
   (numpy in, as its runner calls it, under ``no_grad``) vs our ``RPMATPolicy.act`` inside
   ``fixed_weights()`` as a rollout calls it (the MAT and RPMAT presets; ``mat recompute`` =
-  our MAT preset decoding MAT's way, ``benchmarks/recompute.py``).
+  our MAT preset decoding MAT's way, :mod:`sb3_rpmat.nn.recompute`).
 
 Each group's variants take turns in interleaved rounds in this one process; ``ratio`` = time /
 the official MAT's. The official model is also timed under ``native_kernels()`` (oneDNN off, what

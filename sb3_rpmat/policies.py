@@ -286,9 +286,10 @@ class RPMATPolicy(ActorCriticPolicy):
     def _make_optimizer(self, lr: float) -> None:
         """The optimizer, with what only makes the order (scorer, role encoder) in its own parameter
         group at ``order_lr_scale`` times the learning rate (the group's ``lr_scale``; RPMAT's
-        learning-rate updates apply it)."""
+        learning-rate updates apply it). At ``order_lr_scale=1`` one group holds every parameter:
+        the same update, with one fused Adam step instead of two."""
         order_modules = [m for m in (self.scorer, self.role_encoder) if m is not None]
-        order_ids = {id(p) for m in order_modules for p in m.parameters()}
+        order_ids = {id(p) for m in order_modules for p in m.parameters()} if self.order_lr_scale != 1.0 else set()
         main = [p for p in self.parameters() if id(p) not in order_ids]
         groups: list[dict[str, Any]] = [{"params": main, "lr_scale": 1.0}]
         if order_ids:
@@ -437,7 +438,8 @@ class RPMATPolicy(ActorCriticPolicy):
             order = dist.get_order(greedy_order)
             order_log_prob = dist.log_prob(order)
         ident = self._identities(o_hat, g)
-        decoded = self.decoder.generate(o_hat, order, obs["action_mask"], deterministic, ident=ident)
+        decoded = self.decoder.generate(o_hat, order, obs["action_mask"], deterministic, ident=ident,
+                                       ident_has_enc=True)
         role_probs = None if role is None else th.softmax(role.logits, dim=-1)
         return ActOutput(
             decoded.actions, decoded.log_prob, self.value_norm.denormalize(values), order,
@@ -474,7 +476,8 @@ class RPMATPolicy(ActorCriticPolicy):
             minibatch of 100)
         """
         o_hat, values, g, role, _, scores = self._encode(obs, memory, role_noise, sample=False)
-        log_prob, entropy = self.decoder.evaluate(o_hat, order, actions, obs["action_mask"], self._identities(o_hat, g))
+        log_prob, entropy = self.decoder.evaluate(o_hat, order, actions, obs["action_mask"], self._identities(o_hat, g),
+                                                 ident_has_enc=True)
         dist = self._order_distribution(scores, obs["alive"])
         if dist is None:
             order_log_prob = order_entropy = max_entropy = o_hat.new_zeros(o_hat.shape[0])

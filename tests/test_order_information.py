@@ -263,6 +263,9 @@ def test_scorer_and_role_encoder_have_their_own_learning_rate():
     assert groups[1]["lr"] == pytest.approx(10.0 * groups[0]["lr"])
     model.learn(16)
     assert groups[1]["lr"] == pytest.approx(10.0 * groups[0]["lr"])
+    same = make_model("rpmat", DummyVecEnv([make_order_game]), seed=0, policy_kwargs=dict(n_embd=16), **SMALL)
+    assert len(same.policy.optimizer.param_groups) == 1  # scale 1: one group, one fused Adam step
+    assert {id(p) for p in same.policy.optimizer.param_groups[0]["params"]} == {id(p) for p in same.policy.parameters()}
     mat = make_model("mat", DummyVecEnv([make_order_game]), seed=0, policy_kwargs=dict(n_embd=16), **SMALL)
     assert len(mat.policy.optimizer.param_groups) == 1
     assert np.isclose(mat.policy.optimizer.param_groups[0]["lr"], 1e-3)

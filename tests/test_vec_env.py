@@ -218,3 +218,15 @@ def test_overlapped_rollout_stopped_by_a_callback_leaves_no_step_in_flight():
         model.learn(40, reset_num_timesteps=False)  # and the env still works
     finally:
         venv.close()
+
+
+@pytest.mark.parametrize(("name", "n_envs", "expected"), [
+    ("grf_3v1", 8, "subproc"), ("grf_counterattack_easy", 2, "subproc"), ("grf_3v1", 1, "dummy"),
+    ("order_game", 8, "dummy"), ("ant8x1", 40, "dummy"), ("smax_3m", 1, "jax"),
+])
+def test_auto_vec_env_per_family(name: str, n_envs: int, expected: str) -> None:
+    """``--vec-env auto``: a process per env where the simulator is the cost (GRF, several envs), JAX for SMAX."""
+    from sb3_rpmat.experiment import resolve_vec_env
+
+    assert resolve_vec_env(name, "auto", n_envs) == expected
+    assert resolve_vec_env(name, "dummy", n_envs) == "dummy"  # an explicit choice is kept

@@ -45,7 +45,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     arg("--vec-env", choices=experiment.VEC_ENV_CHOICES, default="auto",
         help="vectorised env: dummy (one process), subproc (SB3, a process per env), batched (worker processes "
              "with several envs each; the transformer presets act for one env group while the other steps), jax "
-             "(SMAX: every env in one batched JAX state) or auto (jax for smax_*, else dummy)")
+             "(SMAX: every env in one batched JAX state) or auto (jax for smax_*, subproc for grf_*, else dummy)")
     arg("--eval-freq", type=int, default=None, help="evaluate every N env steps; <= 0 disables (default: the file's)")
     arg("--eval-episodes", type=int, default=None, help="episodes per evaluation (default: the file's)")
     arg("--save-freq", type=int, default=None, help="checkpoint every N env steps; <= 0 disables (default: the file's)")

@@ -26,7 +26,8 @@ SUCCESS_LABELS = {"smax": "win rate", "football": "score rate"}
 #: :func:`~sb3_rpmat.common.batched_subproc.batched_layout` for an overlapped rollout or not)
 VEC_ENVS: dict[str, type[VecEnv]] = {"dummy": DummyVecEnv, "subproc": SubprocVecEnv, "batched": BatchedSubprocVecEnv}
 #: every ``--vec-env`` choice: those of :data:`VEC_ENVS`, ``jax`` (SMAX only: all battles in one batched JAX
-#: state, :class:`envs.smax_vec.SMAXVecEnv`) and ``auto`` (``jax`` for the ``smax_*`` envs, else ``dummy``)
+#: state, :class:`envs.smax_vec.SMAXVecEnv`) and ``auto`` (:func:`resolve_vec_env`: ``jax`` for ``smax_*``,
+#: ``subproc`` for ``grf_*``, else ``dummy``)
 VEC_ENV_CHOICES = ("auto", *VEC_ENVS, "jax")
 
 
@@ -95,18 +96,26 @@ def check_env_name(name: str, env_kwargs: Mapping[str, Any], render_mode: str | 
         raise ExperimentError(str(exc)) from None
 
 
-def resolve_vec_env(name: str, vec_env: str) -> str:
-    """The vectorised env that ``vec_env`` means for ``name``: ``auto`` becomes ``jax`` for SMAX, else ``dummy``.
+def resolve_vec_env(name: str, vec_env: str, n_envs: int = 2) -> str:
+    """The vectorised env that ``vec_env`` means for ``name``.
+
+    ``auto`` becomes ``jax`` for SMAX (every battle in one JAX state), ``subproc`` for Google Research
+    Football when there are several envs (its simulator is the rollout's cost, so a process per env
+    lets the envs step on every core; ``benchmarks/grf_throughput.py`` measures it), else ``dummy``.
 
     :param name: a registered env name
     :param vec_env: one of :data:`VEC_ENV_CHOICES`
+    :param n_envs: how many envs it holds (one GRF env stays in the process: ``dummy``)
     :return: ``"jax"`` or a key of :data:`VEC_ENVS`
     """
     if vec_env not in VEC_ENV_CHOICES:
         raise ExperimentError(f"--vec-env must be one of {', '.join(VEC_ENV_CHOICES)}, got {vec_env!r}")
-    smax = envs.get_entry(name).factory == "envs.smax:make_smax"
+    factory = envs.get_entry(name).factory
+    smax = factory == "envs.smax:make_smax"
     if vec_env == "auto":
-        return "jax" if smax else "dummy"
+        if smax:
+            return "jax"
+        return "subproc" if factory == "envs.football:make_grf" and n_envs > 1 else "dummy"
     if vec_env == "jax" and not smax:
         raise ExperimentError(f"--vec-env jax steps SMAX envs (smax_*) only, not {name!r}: use dummy, subproc "
                               "or batched")
@@ -135,7 +144,7 @@ def make_env(
     :param n_envs: number of parallel envs
     :param seed: env ``i`` is seeded with ``seed + i``
     :param vec_env: ``"auto"``, ``"dummy"``, ``"subproc"``, ``"batched"`` or ``"jax"`` (:data:`VEC_ENV_CHOICES`;
-        ``auto``: ``jax`` for SMAX, else ``dummy``)
+        ``auto``: see :func:`resolve_vec_env`)
     :param monitor_dir: folder for ``<i>.monitor.csv`` (``None``: Monitor without a file)
     :param append_monitor: append to existing monitor files (resuming)
     :param normalize: wrap in :class:`JointVecNormalize`
@@ -150,7 +159,7 @@ def make_env(
         raise ExperimentError(f"--vec-env must be one of {', '.join(VEC_ENV_CHOICES)}, got {vec_env!r}")
     kwargs = dict(env_kwargs or {}, **({"render_mode": render_mode} if render_mode else {}))
     check_env_name(name, kwargs)
-    vec_env = resolve_vec_env(name, vec_env)
+    vec_env = resolve_vec_env(name, vec_env, n_envs)
     venv: VecEnv
     if vec_env == "jax":  # the same infos as Monitor(SuccessInfo(env)) under DummyVecEnv
         from envs.smax_vec import SMAXVecEnv

@@ -11,7 +11,7 @@ an MLP. So the agent at position ``k`` sees the actions of its predecessors and 
 * :meth:`OrderedDecoder.generate` samples actions one position at a time with a key/value
   cache: each block keeps the keys/values of earlier positions, so the work per position is one
   token. (MAT instead reruns the decoder on the whole prefix at each position;
-  ``benchmarks/recompute.py`` keeps that way, for the speed comparison and the tests: both
+  :mod:`sb3_rpmat.nn.recompute` keeps that way, for the speed comparison and the tests: both
   give the same numbers up to float rounding.)
 
 Speed: at rollout sizes (a few envs, n <= 32, n_embd 64) a decoding position costs the number of
@@ -186,6 +186,16 @@ class OrderedDecoder(nn.Module):
             raise ValueError(f"identity features have size {ident.shape[-1]}, the decoder takes {self.who_dim}")
         return F.pad(self.who_embed(ident[:, :-1]), (0, 0, 1, 0))  # (batch, n, n_embd)
 
+    def _ordered(
+        self, o_hat: th.Tensor, order: th.Tensor, ident: th.Tensor | None, ident_has_enc: bool,
+    ) -> tuple[th.Tensor, th.Tensor | None]:
+        """``o_hat`` and the identity terms in order positions, with one gather where ``ident`` holds ``o_hat``."""
+        if ident is None or self.who_embed is None:
+            return to_order(o_hat, order), None
+        ordered = to_order(ident, order)
+        enc = ordered[..., : o_hat.shape[-1]] if ident_has_enc else to_order(o_hat, order)
+        return enc, self.who_terms(ordered)
+
     # passes ------------------------------------------------------------------------------------
     def features(self, tokens: th.Tensor, enc: th.Tensor, who: th.Tensor | None = None) -> th.Tensor:
         """Full causal pass. :param tokens: ``(batch, L, A+1)``; :param enc: ``(batch, L, n_embd)``;
@@ -203,6 +213,7 @@ class OrderedDecoder(nn.Module):
     def evaluate(
         self, o_hat: th.Tensor, order: th.Tensor, actions: th.Tensor, mask: th.Tensor | None,
         ident: th.Tensor | None = None,
+        ident_has_enc: bool = False,
     ) -> tuple[th.Tensor, th.Tensor]:
         """Teacher-forced log-probs and entropies of stored actions, in the stored order.
 
@@ -211,11 +222,12 @@ class OrderedDecoder(nn.Module):
         :param actions: ``(batch, n)`` or ``(batch, n, A)`` agent-indexed
         :param mask: ``(batch, n, A)`` agent-indexed action mask
         :param ident: ``(batch, n, who_dim)`` agent-indexed identity features (``who_dim > 0``)
+        :param ident_has_enc: ``ident[..., :n_embd]`` is ``o_hat`` itself (gathered once for both)
         :return: log-probs and entropies ``(batch, n)``, agent-indexed
         """
         acts = to_order(actions, order)
-        who = self.who_terms(None if ident is None else to_order(ident, order))
-        feats = self.features(self.shifted_tokens(acts), to_order(o_hat, order), who)
+        enc, who = self._ordered(o_hat, order, ident, ident_has_enc)
+        feats = self.features(self.shifted_tokens(acts), enc, who)
         dist = self.distribution(feats, None if mask is None else to_order(mask, order))
         return from_order(dist.log_prob(acts), order), from_order(dist.entropy(), order)
 
@@ -228,6 +240,7 @@ class OrderedDecoder(nn.Module):
         deterministic: bool = False,
         steps: StepsFactory | None = None,
         ident: th.Tensor | None = None,
+        ident_has_enc: bool = False,
     ) -> DecodeOutput:
         """Sample actions position by position in ``order``.
 
@@ -241,13 +254,13 @@ class OrderedDecoder(nn.Module):
         :param mask: ``(batch, n, A)`` agent-indexed action mask, or ``None``
         :param deterministic: mode of each conditional instead of a sample
         :param steps: how a position's action-head output is computed (``steps(enc) -> step``);
-            ``None``: the cached decoding, :meth:`cached_steps`. (``benchmarks/recompute.py``
-            passes MAT's full-prefix recompute here.)
+            ``None``: the cached decoding, :meth:`cached_steps`. (:mod:`sb3_rpmat.nn.recompute`
+            holds MAT's full-prefix recompute for this.)
         :param ident: ``(batch, n, who_dim)`` agent-indexed identity features (``who_dim > 0``)
+        :param ident_has_enc: ``ident[..., :n_embd]`` is ``o_hat`` itself (gathered once for both)
         """
         batch, n, _ = o_hat.shape
-        enc = to_order(o_hat, order)  # (batch, n, n_embd) in order positions
-        who = self.who_terms(None if ident is None else to_order(ident, order))
+        enc, who = self._ordered(o_hat, order, ident, ident_has_enc)  # (batch, n, n_embd) in order positions
         if mask is not None and bool((mask == 1).all()):
             mask = None
         mask_sorted = None if mask is None else to_order(mask, order)

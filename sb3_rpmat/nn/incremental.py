@@ -23,7 +23,7 @@ otherwise at every ``generate`` call). On top of the attention folds:
 
 The numbers equal the module pass (:meth:`OrderedDecoder.features`) up to float rounding
 (``tests/test_rpmat.py`` compares them with the teacher-forced pass and with the MAT-style
-recompute of ``benchmarks/recompute.py``).
+recompute of :mod:`sb3_rpmat.nn.recompute`).
 """
 
 from __future__ import annotations

@@ -52,10 +52,11 @@ def generate_recomputed(
     mask: th.Tensor | None,
     deterministic: bool = False,
     ident: th.Tensor | None = None,
+    ident_has_enc: bool = False,
 ) -> DecodeOutput:
     """:meth:`OrderedDecoder.generate` with the full-prefix recompute instead of the cache."""
     return OrderedDecoder.generate(decoder, o_hat, order, mask, deterministic,
-                                   steps=partial(recomputed_steps, decoder), ident=ident)
+                                   steps=partial(recomputed_steps, decoder), ident=ident, ident_has_enc=ident_has_enc)
 
 
 @contextmanager
