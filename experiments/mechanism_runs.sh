@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # The runs that compare settings of RPMAT's order and role mechanism, and the SMAX runs, behind
-# docs/results.md ("The order and the roles", "SMAX 2s3z", "SMAX 3s5z_vs_3s6z"). Run folders land in
+# docs/results.md ("The order and the roles", "SMAX 2s3z", "SMAX 3s5z_vs_3s6z", "Google Research Football"). Run folders land in
 # ${LOGS:-logs/mechanism}/<group>/<setting>/<algo>/<env>_<k>/.
-# Usage: bash experiments/mechanism_runs.sh [order_n4|order_n4_presets|order_tokens|order_n2|order_n2_rpmat|order_n2_baselines|smax|smax_scale5|smax_controls|smax_rpmat|smax_hetero|mujoco|collect|smax_protocol]
-#   order_n4, order_n4_presets, order_tokens, order_n2, order_n2_rpmat, order_n2_baselines, smax, smax_scale5, smax_controls, smax_rpmat, smax_hetero, mujoco: run that group's runs,
+# Usage: bash experiments/mechanism_runs.sh [order_n4|order_n4_presets|order_tokens|order_n2|order_n2_rpmat|order_n2_baselines|smax|smax_scale5|smax_controls|smax_rpmat|smax_hetero|grf|mujoco|collect|smax_protocol]
+#   order_n4, order_n4_presets, order_tokens, order_n2, order_n2_rpmat, order_n2_baselines, smax, smax_scale5, smax_controls, smax_rpmat, smax_hetero, grf, mujoco: run that group's runs,
 #   ${JOBS:-2} at a time (one torch thread each).
 #   collect (ONLY="group ..." for some groups): copy the finished runs (evaluations.npz, config.yml,
 #   command.txt, the order and role diagnostics as liveness.csv; no zips) into
@@ -62,6 +62,9 @@ declare -A SETTINGS=(
     [notarget]="order_entropy_target:None"                  # unbounded logits, no entropy floor
     [paper5_tokens]="policy_kwargs:dict(score_form='paper', score_scale=5.0);order_entropy_target:None"
     [roleinfo]="role_info_coef:0.1"                         # the role information bonus
+    # GRF update layouts for the transformer presets (default: MAT's, 10 epochs of one 1,600-sample minibatch,
+    # clip 0.05): 5 epochs of 4 minibatches of 400 with clip 0.2, the layout of their SMAX sections
+    [mb4_clip0.2]="n_epochs:5;batch_size:400;clip_range:0.2"
 )
 ORDER_N2=(--env order_game --eval-freq 5000 --eval-episodes 32
           --env-kwargs n_agents:2 n_symbols:4 episode_length:4 reveal:first)
@@ -182,6 +185,18 @@ smax_hetero() {  # SMAX 3s5z_vs_3s6z (8 against 9, two unit types: the paper's S
     done | queue
 }
 
+grf() {  # a Google Research Football scenario (MAP, default grf_3v1) at STEPS (default 1M), 32 greedy episodes
+    # every 50k steps, one seed of every algorithm (ALGOS, default rpmat mat mat_random mappo) before the next
+    # seed; SETTING (default: the presets' own) and GROUP (the results folder) change what runs
+    local map=${MAP:-grf_3v1} steps=${STEPS:-1000000} group
+    group=${GROUP:-${map}_$((steps / 1000))k}
+    for seed in $SEEDS; do
+        for algo in ${ALGOS:-rpmat mat mat_random mappo}; do
+            echo "run $group ${SETTING:-default} $algo $seed $steps --env $map --eval-freq 50000 --eval-episodes 32"
+        done
+    done | queue
+}
+
 mujoco() {  # a MaMuJoCo env (ENV, default halfcheetah6x1) at STEPS (default 300k), evaluated every
     # EVAL_FREQ steps (default 25k; the paper's protocol at 1M: EVAL_FREQ=50000) with 5 greedy
     # episodes, one seed of every algorithm (ALGOS, default rpmat) and setting (SETTINGS_RUN, default
@@ -199,7 +214,7 @@ mujoco() {  # a MaMuJoCo env (ENV, default halfcheetah6x1) at STEPS (default 300
 
 collect() {
     local group run setting algo seed out labels metric label dir reference runs notes
-    for group in ${ONLY:-order_first_n4_150k_tokens smax_3s5z_300k_tokens order_first_n4_150k order_first_n4_150k_presets order_first_n2_40k smax_2s3z smax_3s5z_vs_3s6z_1000k smax_3s5z_vs_3s6z_2000k smax_3s5z_500k smax_2s3z_1000k halfcheetah6x1_300k halfcheetah6x1_1000k ant8x1_1000k}; do
+    for group in ${ONLY:-order_first_n4_150k_tokens smax_3s5z_300k_tokens order_first_n4_150k order_first_n4_150k_presets order_first_n2_40k smax_2s3z smax_3s5z_vs_3s6z_1000k smax_3s5z_vs_3s6z_2000k smax_3s5z_500k smax_2s3z_1000k grf_3v1_1000k grf_counterattack_easy_1000k halfcheetah6x1_300k halfcheetah6x1_1000k ant8x1_1000k}; do
         [ -d "$LOGS/$group" ] || continue
         labels=()
         # finished runs only (experiment.is_finished): a run still going has a partial evaluations.npz
@@ -224,7 +239,7 @@ print("\n".join(d for d in sys.argv[1:] if is_finished(d)))' "$LOGS/$group"/*/*/
             labels+=("$(basename "$dir")=$dir")
         done
         metric=return
-        case $group in smax_*) metric=success ;; esac
+        case $group in smax_* | grf_*) metric=success ;; esac  # win rate, score rate
         reference=rpmat  # rpmat's default setting, where its runs carry a setting's label
         [ -d "results/$group/seeds/rpmat_paper" ] && reference=rpmat_paper
         # these SMAX groups hold rpmat's current SMAX settings under the label of the setting they were run with
