@@ -187,12 +187,13 @@ smax_hetero() {  # SMAX 3s5z_vs_3s6z (8 against 9, two unit types: the paper's S
 
 grf() {  # a Google Research Football scenario (MAP, default grf_3v1) at STEPS (default 1M), 32 greedy episodes
     # every 50k steps, one seed of every algorithm (ALGOS, default rpmat mat mat_random mappo) before the next
-    # seed; SETTING (default: the presets' own) and GROUP (the results folder) change what runs
+    # seed; SETTING (default: the presets' own), GROUP (the results folder) and VEC_ENV (default: auto, a
+    # process per env; dummy keeps each run on about one core when two run at a time) change what runs
     local map=${MAP:-grf_3v1} steps=${STEPS:-1000000} group
     group=${GROUP:-${map}_$((steps / 1000))k}
     for seed in $SEEDS; do
         for algo in ${ALGOS:-rpmat mat mat_random mappo}; do
-            echo "run $group ${SETTING:-default} $algo $seed $steps --env $map --eval-freq 50000 --eval-episodes 32"
+            echo "run $group ${SETTING:-default} $algo $seed $steps --env $map --eval-freq 50000 --eval-episodes 32 --vec-env ${VEC_ENV:-auto}"
         done
     done | queue
 }

@@ -87,8 +87,10 @@ order_game:
   normalize_values: false     # rewards already in [0, 1]
   policy_kwargs: {score_scale: 5.0}
 
-# Google Research Football academy: MAT's SMAC/GRF settings (lr 5e-4, clip 0.05, entropy 0.01,
-# one minibatch per epoch), 8 envs x 200 steps; not tuned here.
+# Google Research Football academy: MAT's GRF learning rate and entropy (lr 5e-4, entropy 0.01),
+# 8 envs x 200 steps = 1600 samples per update; but 5 epochs of 4 minibatches of 400 and clip 0.2,
+# not MAT's one minibatch and clip 0.05, as in the smax_ sections below (the calibration on grf_3v1:
+# docs/results.md, "Google Research Football"). The envs step in a process each (--vec-env auto).
 grf_3v1: &discrete_long
   n_timesteps: 5.0e6
   normalize: false
@@ -96,8 +98,9 @@ grf_3v1: &discrete_long
   eval_episodes: 32
   learning_rate: 5.0e-4
   n_steps: 200
-  batch_size: 1600
-  clip_range: 0.05
+  batch_size: 400
+  n_epochs: 5
+  clip_range: 0.2
   ent_coef: 0.01
 grf_counterattack_easy: *discrete_long
 grf_pass_shoot: *discrete_long
