@@ -70,7 +70,8 @@ def main() -> None:
     head = "| step | " + " | ".join(f"{lb}: eval score, eval return, train return" for lb in table) + " |"
     lines = [head, "|---|" + "---|" * len(table)]
     for i in range(len(next(iter(table.values())))):
-        cells = [f"{t[i]['eval_score']:.3f}, {t[i]['eval_return']:.3f}, {t[i]['train_return']:.3f}" for t in table.values()]
+        cells = [f"{t[i]['eval_score']:.3f}, {t[i]['eval_return']:.3f}, {t[i]['train_return']:.3f}"
+                 for t in table.values()]
         lines.append(f"| {next(iter(table.values()))[i]['step'] // 1000}k | " + " | ".join(cells) + " |")
     means = [f"{np.nanmean([r['eval_score'] for r in t]):.3f}, {np.nanmean([r['eval_return'] for r in t]):.3f}, "
              f"{np.nanmean([r['train_return'] for r in t]):.3f}" for t in table.values()]
@@ -85,7 +86,8 @@ def main() -> None:
             w.writerow(["label", "step", "eval_score", "eval_return", "train_return", "train_episodes"])
             for label, t in table.items():
                 for r in t:
-                    w.writerow([label, r["step"], r["eval_score"], r["eval_return"], r["train_return"], r["train_episodes"]])
+                    w.writerow([label, r["step"], r["eval_score"], r["eval_return"], r["train_return"],
+                                r["train_episodes"]])
 
 
 if __name__ == "__main__":
