@@ -161,14 +161,17 @@ class OrderedDecoder(nn.Module):
 
     def action_token(self, action: th.Tensor) -> th.Tensor:
         """:param action: ``(...)`` long or ``(..., A)`` float -> ``(..., A + 1)`` token."""
-        if self.discrete:
-            encoded = F.one_hot(action.long(), self.action_dim).float()
-        else:
-            encoded = action
-        return F.pad(encoded, (0, 1))
+        if self.discrete:  # the one-hot written straight into the padded token (no range check, no pad)
+            token = th.zeros(*action.shape, self.action_dim + 1, device=action.device)
+            return token.scatter_(-1, action.long().unsqueeze(-1), 1.0)
+        return F.pad(action, (0, 1))
 
     def shifted_tokens(self, actions_in_order: th.Tensor) -> th.Tensor:
         """Teacher-forcing input: start token, then the actions of positions ``0..n-2``."""
+        if self.discrete:  # the start flag is the token's last slot, "action" ``action_dim``: one scatter
+            previous = actions_in_order[:, :-1].long()
+            start = previous.new_full((previous.shape[0], 1), self.action_dim)
+            return self.action_token(th.cat([start, previous], dim=1))
         tokens = self.action_token(actions_in_order[:, :-1])
         start = self.start_token(tokens.shape[0], tokens).unsqueeze(1)
         return th.cat([start, tokens], dim=1)  # (batch, n, A + 1)
