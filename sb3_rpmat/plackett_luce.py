@@ -65,10 +65,12 @@ class PlackettLuce:
     def _masked(self, logits: th.Tensor) -> th.Tensor:
         return logits if self.valid is None else logits.masked_fill(~self.valid, _OUT)
 
-    def log_prob(self, order: th.Tensor) -> th.Tensor:
+    def log_prob(self, order: th.Tensor, places: int | None = None) -> th.Tensor:
         """Exact log-probability of each order (of its valid items' places).
 
         :param order: ``(batch, n)`` or ``(batch, n_orders, n)``: ``order[..., k]`` is the item at position k
+        :param places: ``None``: the whole order; ``k``: its first ``k`` places only, the
+            probability of the top-k list ``order[..., :k]`` (the later places marginalised out)
         :return: ``(batch,)`` or ``(batch, n_orders)``
         """
         logits = self._masked(self.logits)
@@ -81,6 +83,8 @@ class PlackettLuce:
         if self.valid is not None:
             valid = self.valid if order.dim() == 2 else self.valid.unsqueeze(1).expand(*order.shape)
             terms = terms * valid.gather(-1, order)  # a left-out item's place is no choice
+        if places is not None and places < self.n:
+            terms = terms[..., :places]
         return terms.sum(-1)
 
     def _sorted(self, keys: th.Tensor) -> th.Tensor:

@@ -135,6 +135,11 @@ class RPMATPolicy(ActorCriticPolicy):
         ``False``: they see ``o_hat`` detached, so the rank loss trains only what makes the scores
         (RGCA or PMAT's scorer, and the role encoder), as Eq 13's ratio is written, over "the
         parameters of RGCA". The numbers acting and training compute are the same either way.
+    :param rank_places: ``None`` (default): the order's log-probability, which the rank loss's
+        ratio (Eq 13) compares, is the whole Plackett-Luce order's; a number ``k``: that of its first
+        ``k`` places only (a top-k Plackett-Luce: who acts first, ..., k-th). The ratio then carries
+        no factor of the later places, whose choices the team advantage says least about; they
+        still get the order entropy's gradient. Acting samples the whole order either way.
     :param init: ``"mat"``: MAT's initialisation (orthogonal, gain 0.01 on output layers, ReLU gain
         where an activation follows, zero biases; :mod:`sb3_rpmat.nn.init`) for the modules MAT
         has, the encoder and the decoder, while RPMAT's own (role encoder, RGCA / PMAT scorer)
@@ -178,6 +183,7 @@ class RPMATPolicy(ActorCriticPolicy):
         *,
         role_assign: str = "soft",
         encoder_rank_grad: bool = True,
+        rank_places: int | None = None,
         init: str = "mat",
         sample_when_greedy: tuple[str, ...] | list[str] = (),
         **unknown: Any,
@@ -213,6 +219,10 @@ class RPMATPolicy(ActorCriticPolicy):
             raise ValueError("tokens='agent_role' needs role vectors: use tokens='agent' with roles='none'")
         if order_lr_scale <= 0:
             raise ValueError(f"order_lr_scale must be > 0, got {order_lr_scale}")
+        if rank_places is not None and (isinstance(rank_places, bool) or int(rank_places) != rank_places
+                                        or rank_places < 1):
+            raise ValueError(f"rank_places must be a whole number >= 1 or None, got {rank_places!r}")
+        self.rank_places = None if rank_places is None else int(rank_places)
         self.tokens = tokens
         self.order_lr_scale = float(order_lr_scale)
         self.init = init
@@ -319,7 +329,7 @@ class RPMATPolicy(ActorCriticPolicy):
             roles=self.role_mode, n_roles=self.n_roles, role_hidden=self.role_hidden,
             history_len=self.history_len, role_memory=self.role_memory, tokens=self.tokens,
             gumbel_tau=self.gumbel_tau, score_scale=self.score_scale, score_form=self.score_form,
-            role_assign=self.role_assign, encoder_rank_grad=self.encoder_rank_grad,
+            role_assign=self.role_assign, encoder_rank_grad=self.encoder_rank_grad, rank_places=self.rank_places,
             order_lr_scale=self.order_lr_scale, sample_when_greedy=self.sample_when_greedy,
             init=self.init, std_bound=self.std_bound,
         )
@@ -436,7 +446,7 @@ class RPMATPolicy(ActorCriticPolicy):
         else:  # MAT-Random's order stays random when actions are greedy: that is the ablation
             greedy_order = deterministic and self.order_mode != "random" and "order" not in self.sample_when_greedy
             order = dist.get_order(greedy_order)
-            order_log_prob = dist.log_prob(order)
+            order_log_prob = dist.log_prob(order, self.rank_places)
         ident = self._identities(o_hat, g)
         decoded = self.decoder.generate(o_hat, order, obs["action_mask"], deterministic, ident=ident,
                                        ident_has_enc=True)
@@ -482,7 +492,7 @@ class RPMATPolicy(ActorCriticPolicy):
         if dist is None:
             order_log_prob = order_entropy = max_entropy = o_hat.new_zeros(o_hat.shape[0])
         else:
-            order_log_prob = dist.log_prob(order)
+            order_log_prob = dist.log_prob(order, self.rank_places)
             with th.set_grad_enabled(th.is_grad_enabled() and order_entropy_grad):
                 order_entropy = dist.entropy(order)
             max_entropy = dist.max_entropy()

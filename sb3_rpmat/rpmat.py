@@ -9,8 +9,9 @@ The total loss (Eq 15) per minibatch is::
 * ``L_dec`` (Eq 4): PPO clip with one ratio *per agent*, each agent's action re-scored in the
   stored order with its predecessors' stored actions, and that agent's GAE advantage;
 * ``L_enc`` (Eq 3): per-agent value loss (optionally clipped, Huber, on normalised targets);
-* ``L_rank`` (Eq 13): PPO clip on the ratio of Plackett-Luce probabilities of the stored order,
-  with the global advantage (mean over alive agents of their normalised advantages);
+* ``L_rank`` (Eq 13): PPO clip on the ratio of Plackett-Luce probabilities of the stored order
+  (of its first ``rank_places`` places where the policy sets it), with the global advantage (mean
+  over alive agents of their normalised advantages);
 * ``L_distinct`` / ``L_consist`` (Eq 6, 7, 14): the role encoder's regularisers (Eq 6 in the
   ``distinct_form`` chosen, Eq 7 over alive agents), and ``L_balance``: the batch's role usage
   against uniform usage (:mod:`sb3_rpmat.nn.role_encoder`); ``I``: the mutual information between

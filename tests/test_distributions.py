@@ -124,3 +124,31 @@ def test_pmat_form_gives_order_probabilities_proportional_to_the_scores(n):
                 left.remove(item)
             assert float(got[row, p]) == pytest.approx(expected, rel=1e-9)
     assert float(got.sum(-1).min()) == pytest.approx(1.0, abs=1e-9)
+
+
+@pytest.mark.parametrize("places", [1, 2, 3])
+def test_top_k_log_prob_is_the_marginal_of_the_first_places(places):
+    """``log_prob(order, k)`` is the probability of the first k places, every completion summed."""
+    th.manual_seed(places)
+    n = 4
+    logits = th.randn(1, n) * 2
+    dist = PlackettLuce(logits)
+    perms = _all_permutations(n)
+    full = dist.log_prob(perms[None])[0].exp()  # (n!,)
+    head = dist.log_prob(perms[None], places)[0].exp()
+    for index, perm in enumerate(perms):
+        same_head = (perms[:, :places] == perm[:places]).all(-1)
+        assert head[index].item() == pytest.approx(full[same_head].sum().item(), abs=1e-6)
+    # and it is not the whole order's unless the later places are forced
+    assert places == n - 1 or not th.allclose(head, full)
+
+
+def test_top_k_log_prob_counts_only_living_places():
+    logits = th.tensor([[0.5, 2.0, -1.0, 0.3]])
+    valid = th.tensor([[True, False, True, False]])
+    order = th.tensor([[2, 0, 1, 3]])  # the two living, then the dead in index order
+    dist = PlackettLuce(logits, valid)
+    # two living agents: the first place decides the order, so top-1 is the whole probability
+    assert dist.log_prob(order, 1).item() == pytest.approx(dist.log_prob(order).item(), abs=1e-6)
+    expected = -math.log1p(math.exp(0.5 - (-1.0)))  # agent 2 first among {0, 2}
+    assert dist.log_prob(order, 3).item() == pytest.approx(expected, abs=1e-6)

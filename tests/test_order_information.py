@@ -269,3 +269,32 @@ def test_scorer_and_role_encoder_have_their_own_learning_rate():
     mat = make_model("mat", DummyVecEnv([make_order_game]), seed=0, policy_kwargs=dict(n_embd=16), **SMALL)
     assert len(mat.policy.optimizer.param_groups) == 1
     assert np.isclose(mat.policy.optimizer.param_groups[0]["lr"], 1e-3)
+
+
+def test_a_leader_only_rank_loss_sees_the_first_place_alone():
+    """``rank_places=1``: the stored and replayed order log-probability is the first place's, the
+    rollout replays exactly, and the rank loss's gradient on the order logits moves nothing but
+    the first place's softmax (the later places get none)."""
+    venv = DummyVecEnv([make_order_game] * 2)
+    model = make_model("rpmat", venv, seed=0, policy_kwargs=dict(n_embd=16, rank_places=1), **SMALL)
+    model.learn(16)
+    assert max(model.first_minibatch_deviation.values()) <= 1e-5
+    policy = model.policy
+    batch = next(model.rollout_buffer.get(16))
+    with th.no_grad():
+        ev = policy.evaluate(batch.observations, batch.actions, batch.orders, batch.role_memory,
+                             role_noise=batch.role_noise)
+    first_place = th.log_softmax(policy.order_logits(ev.scores), -1).gather(-1, batch.orders[:, :1])[:, 0]
+    assert th.allclose(ev.order_log_prob, first_place, atol=1e-5)
+    logits = th.randn(5, 4, requires_grad=True)
+    order = PlackettLuce(logits.detach()).sample()
+    head = PlackettLuce(logits).log_prob(order, policy.rank_places)
+    (grad,) = th.autograd.grad(head.sum(), logits)
+    first = th.softmax(logits.detach(), -1)
+    expected = -first
+    expected[th.arange(5), order[:, 0]] += 1.0  # d log softmax(s)[first] / ds
+    assert th.allclose(grad, expected, atol=1e-6)
+    # the whole order's log-probability differs: later places add their factors
+    assert not th.allclose(head, PlackettLuce(logits).log_prob(order))
+    with pytest.raises(ValueError, match="rank_places"):
+        make_model("rpmat", venv, seed=0, policy_kwargs=dict(n_embd=16, rank_places=0), **SMALL)
