@@ -44,6 +44,7 @@ from stable_baselines3.common.monitor import Monitor, ResultsWriter
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
 from envs.joint import JointEnv, standardize_rows
+from envs.monitor import run_clock_start
 from envs.smax import SMAXParallelEnv, _import_jax, _SMAXCore
 
 OBS_KEYS = ("obs", "state", "alive", "action_mask")
@@ -197,6 +198,8 @@ class SMAXVecEnv(VecEnv):
         self._actions: np.ndarray | None = None
         self.t_start = time.time()
         self._writers: list[ResultsWriter] | None = None
+        if monitor_dir is not None and append_monitor:  # a resumed run's clock starts at its first start
+            self.t_start = run_clock_start(os.path.join(str(monitor_dir), "0.monitor.csv")) or self.t_start
         if monitor_dir is not None:
             header: dict[str, float | str] = {"t_start": self.t_start, "env_id": "None"}
             self._writers = [

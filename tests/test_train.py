@@ -410,3 +410,31 @@ def test_a_preset_default_that_is_not_its_identity_can_be_changed():
     experiment.validate_hyperparams("pmat", hp)  # pmat's score_form is a default, not what makes it pmat
     with pytest.raises(experiment.ExperimentError, match="what makes the preset"):
         experiment.validate_hyperparams("pmat", {**hp, "policy_kwargs": {"roles": "learned"}})
+
+
+def _innermost(venv):
+    while isinstance(venv, VecEnvWrapper):
+        venv = venv.venv
+    return venv
+
+
+def test_a_resume_keeps_the_runs_vec_env_clock_and_no_type_warning(tmp_path, recwarn):
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    first = train.main(["--algo", "mat", "-n", "64", "-f", str(tmp_path), "--vec-env", "subproc", *TINY])
+    assert experiment.read_config(first["run_dir"])["vec_env"] == "subproc"
+    monitor = first["run_dir"] / "0.monitor.csv"
+    times_before = [float(row.split(",")[2]) for row in monitor.read_text().splitlines()[2:]]
+    time.sleep(1.5)
+    assert not [w for w in recwarn if "not of the same type" in str(w.message)]  # its eval env is a DummyVecEnv
+    second = train.main(["-i", str(first["path"]), "-n", "128", "--no-progress", "--verbose", "0"])
+    assert isinstance(_innermost(second["model"].get_env()), SubprocVecEnv)  # not auto's dummy for order_game
+    # the resumed Monitors (in the worker processes) count from the run's first start: t keeps rising
+    times = [float(row.split(",")[2]) for row in monitor.read_text().splitlines()[2:]]
+    assert len(times) > len(times_before) and times[len(times_before)] > max(times_before) + 1.5
+    third = train.main(["-i", str(second["path"]), "-n", "192", "--vec-env", "dummy", "--no-progress",
+                        "--verbose", "0"])
+    assert isinstance(_innermost(third["model"].get_env()), DummyVecEnv)  # told otherwise: the transitions are the same
+    with pytest.raises(SystemExit):  # an env the choice cannot step fails before any run folder exists
+        train.main(["--algo", "mat", "-f", str(tmp_path / "bad"), "--vec-env", "jax", *TINY])
+    assert not (tmp_path / "bad").exists()

@@ -6,7 +6,7 @@ env is built, how an interrupted run is checkpointed and resumed, and how a run 
 checkpoint is loaded back for evaluation. A run folder looks like RL-Zoo's::
 
     logs/<algo>/<env>_<k>/
-        config.yml          algo, env, env_kwargs, seed and the resolved hyperparameters
+        config.yml          algo, env, env_kwargs, seed, vec_env and the resolved hyperparameters
         command.txt         every command line that trained this run (one per resume)
         <env>.zip           the final model           vecnormalize.pkl
         best_model.zip      best evaluation so far    best_model_vecnormalize.pkl

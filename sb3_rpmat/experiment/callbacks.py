@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import signal
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -118,6 +119,13 @@ class RunEvalCallback(EvalCallback):
         )
         self.log_path = str(partial)  # np.savez writes here; SaveLatest renames it to evaluations.npz
         self.latest = latest
+
+    def _init_callback(self) -> None:
+        # training in worker processes (subproc, batched) and evaluating in one process is this
+        # project's layout, not a mistake: SB3's "not of the same type" warning says nothing here
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="Training and eval env are not of the same type")
+            super()._init_callback()
 
 
 class _SaveBest(BaseCallback):

@@ -42,10 +42,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     arg("-f", "--log-folder", default=None,
         help="root of the run folders <log-folder>/<algo>/<env>_<k>/ (default: logs)")
     arg("--n-envs", type=int, default=None, help="number of parallel training envs (default: the file's)")
-    arg("--vec-env", choices=experiment.VEC_ENV_CHOICES, default="auto",
+    arg("--vec-env", choices=experiment.VEC_ENV_CHOICES, default=None,
         help="vectorised env: dummy (one process), subproc (SB3, a process per env), batched (worker processes "
              "with several envs each; the transformer presets act for one env group while the other steps), jax "
-             "(SMAX: every env in one batched JAX state) or auto (jax for smax_*, subproc for grf_*, else dummy)")
+             "(SMAX: every env in one batched JAX state) or auto (jax for smax_*, subproc for grf_*, else dummy); "
+             "default: auto, on resume the run's own (config.yml)")
     arg("--eval-freq", type=int, default=None, help="evaluate every N env steps; <= 0 disables (default: the file's)")
     arg("--eval-episodes", type=int, default=None, help="episodes per evaluation (default: the file's)")
     arg("--save-freq", type=int, default=None, help="checkpoint every N env steps; <= 0 disables (default: the file's)")
@@ -115,6 +116,7 @@ def run(args: argparse.Namespace, argv: list[str], hooks: experiment.RunHooks | 
         checkpoint, run_dir, config = resume_point(args)
         algo, env_name, seed = config["algo"], config["env"], int(config["seed"])
         hp, env_kwargs = dict(config["hyperparams"]), dict(config.get("env_kwargs") or {})
+        vec_env = args.vec_env or config.get("vec_env", "auto")  # the run's own, unless told otherwise
         if args.n_timesteps is not None:
             hp["n_timesteps"] = args.n_timesteps
     else:
@@ -129,8 +131,11 @@ def run(args: argparse.Namespace, argv: list[str], hooks: experiment.RunHooks | 
         experiment.validate_hyperparams(algo, hp)
         experiment.check_env_name(env_name, env_kwargs)
         seed = args.seed if args.seed is not None else int(np.random.randint(2**31 - 1))
+        vec_env = args.vec_env or "auto"
+        experiment.resolve_vec_env(env_name, vec_env, int(hp.get("n_envs", 1)))  # fails before the run folder exists
         run_dir = experiment.new_run_dir(args.log_folder or "logs", algo, env_name)
-        experiment.save_config(run_dir, dict(algo=algo, env=env_name, env_kwargs=env_kwargs, seed=seed, hyperparams=hp))
+        experiment.save_config(run_dir, dict(algo=algo, env=env_name, env_kwargs=env_kwargs, seed=seed, vec_env=vec_env,
+                                             hyperparams=hp))
     if hooks is not None:
         hooks.on_run_dir(run_dir)
     n_timesteps, n_envs = int(hp["n_timesteps"]), int(hp.get("n_envs", 1))
@@ -149,7 +154,7 @@ def run(args: argparse.Namespace, argv: list[str], hooks: experiment.RunHooks | 
     # 3. envs: monitored training envs (+ normalisation), an evaluation env sharing the statistics
     stats = experiment.vecnormalize_path(checkpoint) if resume and hp.get("normalize") else None
     overlap = get_spec(algo).algo.endswith(":RPMAT")  # the transformer presets act while envs step
-    env = experiment.make_env(env_name, env_kwargs, n_envs, seed + done_steps, args.vec_env, monitor_dir=run_dir,
+    env = experiment.make_env(env_name, env_kwargs, n_envs, seed + done_steps, vec_env, monitor_dir=run_dir,
                               append_monitor=resume, normalize=bool(hp.get("normalize")),
                               normalize_kwargs=hp.get("normalize_kwargs"), stats_path=stats, overlap=overlap)
     eval_freq, save_freq = int(hp.get("eval_freq", 0)), int(hp.get("save_freq", 0))

@@ -11,9 +11,11 @@ from typing import Any
 
 import gymnasium
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
 
 import envs
+from envs.monitor import run_clock_start
 from sb3_rpmat.common.batched_subproc import BatchedSubprocVecEnv, GroupedVecNormalize, batched_layout
 from sb3_rpmat.experiment.errors import ExperimentError
 
@@ -85,6 +87,16 @@ def _make_env(name: str, env_kwargs: Mapping[str, Any]) -> gymnasium.Env:
     if multiprocessing.parent_process() is not None:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
     return SuccessInfo(envs.make_env(name, **env_kwargs))
+
+
+def _continue_clock(env: gymnasium.Env) -> gymnasium.Env:
+    """``make_vec_env``'s ``wrapper_class`` on resume, so ``env`` is the Monitor it just made: it takes
+    its file's ``t_start`` (no new wrapper layer: ``env`` is returned as it is)."""
+    if isinstance(env, Monitor) and env.results_writer is not None:
+        start = run_clock_start(env.results_writer.file_handler.name)
+        if start is not None:
+            env.t_start = start
+    return env
 
 
 def check_env_name(name: str, env_kwargs: Mapping[str, Any], render_mode: str | None = None) -> None:
@@ -173,6 +185,7 @@ def make_env(
             vec_env_kwargs=batched_layout(overlap) if vec_env == "batched" else None,
             monitor_dir=None if monitor_dir is None else str(monitor_dir),
             monitor_kwargs={"override_existing": not append_monitor},
+            wrapper_class=_continue_clock if append_monitor and monitor_dir is not None else None,
         )
     if stats_path is not None:
         try:
