@@ -22,16 +22,31 @@ import numpy as np
 
 
 def training_episodes(folder: Path) -> tuple[np.ndarray, np.ndarray]:
-    """``(steps, returns)`` of the training episodes, in the order they ended (by wall time)."""
-    ends: list[tuple[float, float, int]] = []
+    """``(steps, returns)`` of the training episodes, in the order they ended (by wall time).
+
+    A run resumed before Monitors kept the run's clock restarted ``t`` at 0 in every file: each
+    restart (a drop of ``t`` in a file) then starts a segment, shifted by the latest ``t`` of the
+    segment before in any file.
+    """
     files = sorted(folder.glob("*.monitor.csv"))
     if not files:
         raise SystemExit(f"{folder}: no <i>.monitor.csv files (the training envs' episodes)")
+    per_file: list[list[tuple[int, float, float, int]]] = []  # (segment, t, return, length)
     for path in files:
         with path.open() as f:
             next(f)  # the JSON header line
-            ends += [(float(r["t"]), float(r["r"]), int(r["l"])) for r in csv.DictReader(f)]
-    ends.sort()
+            rows_, segment, last = [], 0, -1.0
+            for r in csv.DictReader(f):
+                t = float(r["t"])
+                segment += t < last
+                last = t
+                rows_.append((segment, t, float(r["r"]), int(r["l"])))
+        per_file.append(rows_)
+    n_segments = 1 + max((row[0] for rows_ in per_file for row in rows_), default=0)
+    ends_at = [max((row[1] for rows_ in per_file for row in rows_ if row[0] == k), default=0.0)
+               for k in range(n_segments)]
+    offsets = np.concatenate([[0.0], np.cumsum(ends_at)[:-1]])
+    ends = sorted((offsets[seg] + t, ret, length) for rows_ in per_file for seg, t, ret, length in rows_)
     lengths = np.array([e[2] for e in ends])
     return np.cumsum(lengths), np.array([e[1] for e in ends])
 

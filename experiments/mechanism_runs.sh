@@ -62,6 +62,8 @@ declare -A SETTINGS=(
     [notarget]="order_entropy_target:None"                  # unbounded logits, no entropy floor
     [paper5_tokens]="policy_kwargs:dict(score_form='paper', score_scale=5.0);order_entropy_target:None"
     [roleinfo]="role_info_coef:0.1"                         # the role information bonus
+    [leader_rank]="policy_kwargs:dict(rank_places=1)"       # the rank ratio over who acts first only (top-1)
+    [rank_detached]="policy_kwargs:dict(encoder_rank_grad=False)"  # the rank loss kept off the shared encoder
     # GRF update layouts for the transformer presets (default: MAT's, 10 epochs of one 1,600-sample minibatch,
     # clip 0.05): 5 epochs of 4 minibatches of 400 with clip 0.2, the layout of their SMAX sections
     [mb4_clip0.2]="n_epochs:5;batch_size:400;clip_range:0.2"
