@@ -8,7 +8,8 @@
 #   collect (ONLY="group ..." for some groups): copy the finished runs (evaluations.npz, config.yml,
 #   command.txt, the order and role diagnostics as liveness.csv; no zips) into
 #   results/<group>/seeds/<label>/<algo>_s<seed>/ (label: the algorithm, with "_<setting>" for
-#   a setting other than the default) and rebuild each group's report from them, one label each.
+#   a setting other than the default) and rebuild each group's report from them, one label each;
+#   a run whose evaluations.npz and config.yml were copied before is skipped (FRESH=1 copies all).
 #   smax_protocol: from collected results only, the 3s5z_vs_3s6z report at the budget rule "1M steps,
 #   or 2M for a seed that had not reached 0.8 by 1M" (results/smax_3s5z_vs_3s6z_protocol/).
 set -euo pipefail
@@ -216,13 +217,14 @@ mujoco() {  # a MaMuJoCo env (ENV, default halfcheetah6x1) at STEPS (default 300
 }
 
 collect() {
-    local group run setting algo seed out labels metric label dir reference runs notes
-    for group in ${ONLY:-order_first_n4_150k_tokens smax_3s5z_300k_tokens smax_3s5z_500k_tokens smax_3s5z_vs_3s6z_1000k_tokens halfcheetah6x1_300k_tokens order_first_n4_150k order_first_n4_150k_presets order_first_n2_40k smax_2s3z smax_3s5z_vs_3s6z_1000k smax_3s5z_vs_3s6z_2000k smax_3s5z_500k smax_2s3z_1000k grf_3v1_1000k grf_counterattack_easy_1000k halfcheetah6x1_300k halfcheetah6x1_1000k ant8x1_1000k}; do
+    local group run setting algo seed out labels metric label dir reference runs notes pairs
+    for group in ${ONLY:-order_first_n4_150k_tokens smax_3s5z_300k_tokens smax_3s5z_500k_tokens smax_3s5z_vs_3s6z_1000k_tokens halfcheetah6x1_300k_tokens order_first_n4_150k order_first_n4_150k_presets order_first_n2_40k smax_2s3z smax_3s5z_vs_3s6z_1000k smax_3s5z_vs_3s6z_2000k smax_3s5z_500k smax_2s3z_1000k grf_3v1_1000k grf_counterattack_easy_1000k halfcheetah6x1_300k halfcheetah6x1_1000k ant8x1_1000k_tokens ant8x1_1000k}; do
         [ -d "$LOGS/$group" ] || continue
         labels=()
         # finished runs only (experiment.is_finished): a run still going has a partial evaluations.npz
         mapfile -t runs < <("$PY" -c 'import sys; from sb3_rpmat.experiment import is_finished
 print("\n".join(d for d in sys.argv[1:] if is_finished(d)))' "$LOGS/$group"/*/*/*/)
+        pairs=()  # run folder, results folder: the runs whose files are new or changed
         for run in "${runs[@]}"; do
             [ -f "$run/evaluations.npz" ] || continue
             setting=$(basename "$(dirname "$(dirname "$run")")")
@@ -231,13 +233,18 @@ print("\n".join(d for d in sys.argv[1:] if is_finished(d)))' "$LOGS/$group"/*/*/
             label=$algo
             case $setting in default | mat_mujoco) ;; *) label=${algo}_$setting ;; esac
             out=results/$group/seeds/$label/${algo}_s$seed
+            # a finished run copied before is left as it is (FRESH=1 copies and re-reads every run)
+            if [ -z "${FRESH:-}" ] && cmp -s "$run/evaluations.npz" "$out/evaluations.npz" \
+                && cmp -s "$run/config.yml" "$out/config.yml"; then continue; fi
             mkdir -p "$out"
             cp "$run/evaluations.npz" "$run/config.yml" "$out/"
             # the run folder relative to a checkout, as a plain run of this script puts it
             if [ -f "$run/command.txt" ]; then sed "s|-f ${LOGS%/}/|-f logs/mechanism/|" "$run/command.txt" > "$out/command.txt"; fi
-            "$PY" -c "import sys; from sb3_rpmat.analysis.liveness import save_liveness as s; s(*sys.argv[1:])" \
-                "$run" "$out"
+            pairs+=("$run" "$out")
         done
+        # the diagnostics of every new run, read from its TensorBoard events in one process
+        [ ${#pairs[@]} -eq 0 ] || "$PY" -c 'import sys; from sb3_rpmat.analysis.liveness import save_liveness
+for run, out in zip(sys.argv[1::2], sys.argv[2::2]): save_liveness(run, out)' "${pairs[@]}"
         for dir in results/"$group"/seeds/*/; do
             labels+=("$(basename "$dir")=$dir")
         done
