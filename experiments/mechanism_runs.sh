@@ -217,7 +217,7 @@ mujoco() {  # a MaMuJoCo env (ENV, default halfcheetah6x1) at STEPS (default 300
 }
 
 collect() {
-    local group run setting algo seed out labels metric label dir reference runs notes pairs
+    local group run setting algo seed out labels metric label dir reference runs notes pairs i
     for group in ${ONLY:-order_first_n4_150k_tokens smax_3s5z_300k_tokens smax_3s5z_500k_tokens smax_3s5z_vs_3s6z_1000k_tokens halfcheetah6x1_300k_tokens order_first_n4_150k order_first_n4_150k_presets order_first_n2_40k smax_2s3z smax_3s5z_vs_3s6z_1000k smax_3s5z_vs_3s6z_2000k smax_3s5z_500k smax_2s3z_1000k grf_3v1_1000k grf_counterattack_easy_1000k halfcheetah6x1_300k halfcheetah6x1_1000k ant8x1_1000k_tokens ant8x1_1000k}; do
         [ -d "$LOGS/$group" ] || continue
         labels=()
@@ -237,14 +237,18 @@ print("\n".join(d for d in sys.argv[1:] if is_finished(d)))' "$LOGS/$group"/*/*/
             if [ -z "${FRESH:-}" ] && cmp -s "$run/evaluations.npz" "$out/evaluations.npz" \
                 && cmp -s "$run/config.yml" "$out/config.yml"; then continue; fi
             mkdir -p "$out"
-            cp "$run/evaluations.npz" "$run/config.yml" "$out/"
+            cp "$run/config.yml" "$out/"  # evaluations.npz last, once its diagnostics are written
             # the run folder relative to a checkout, as a plain run of this script puts it
             if [ -f "$run/command.txt" ]; then sed "s|-f ${LOGS%/}/|-f logs/mechanism/|" "$run/command.txt" > "$out/command.txt"; fi
             pairs+=("$run" "$out")
         done
-        # the diagnostics of every new run, read from its TensorBoard events in one process
-        [ ${#pairs[@]} -eq 0 ] || "$PY" -c 'import sys; from sb3_rpmat.analysis.liveness import save_liveness
+        # the diagnostics of every new run, read from its TensorBoard events in one process; then its
+        # evaluations.npz, so that a collection stopped before this point redoes those runs
+        if [ ${#pairs[@]} -gt 0 ]; then
+            "$PY" -c 'import sys; from sb3_rpmat.analysis.liveness import save_liveness
 for run, out in zip(sys.argv[1::2], sys.argv[2::2]): save_liveness(run, out)' "${pairs[@]}"
+            for ((i = 0; i < ${#pairs[@]}; i += 2)); do cp "${pairs[i]}/evaluations.npz" "${pairs[i + 1]}/"; done
+        fi
         for dir in results/"$group"/seeds/*/; do
             labels+=("$(basename "$dir")=$dir")
         done
