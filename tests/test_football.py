@@ -142,3 +142,5 @@ def test_a_training_run_prints_no_gym_notice_and_ends_with_the_score_rate(tmp_pa
     assert "unmaintained" not in proc.stderr + proc.stdout
     (summary,) = [line for line in proc.stdout.splitlines() if line.startswith("evaluations")]
     assert re.search(r"last at 64 steps: score rate \d\.\d\d, return ", summary), summary
+    (sampled,) = [line for line in proc.stdout.splitlines() if "with sampled actions" in line]  # on for grf_*
+    assert re.search(r"with sampled actions: score rate \d\.\d\d, return ", sampled), sampled

@@ -143,6 +143,23 @@ def test_success_metric_uses_saved_successes(tmp_path):
         report.find_runs([tmp_path / "mat"], metric="success")
 
 
+def test_sampled_metric_reads_the_sampled_successes(tmp_path):
+    greedy = np.zeros((6, 2), dtype=bool)
+    sampled = np.array([[0, 0], [0, 1], [1, 1], [0, 1], [1, 0], [1, 1]], dtype=bool)
+    write_run(tmp_path, "mat", "grf_3v1", 1, np.zeros((6, 2)), successes=greedy)
+    npz = tmp_path / "mat" / "grf_3v1_1" / "evaluations.npz"
+    with np.load(npz) as data:
+        arrays = dict(data)
+    np.savez(npz, **arrays, sampled_successes=sampled)
+    (run,) = report.find_runs([tmp_path], metric="sampled")
+    assert run.final() == pytest.approx(sampled[-5:].mean()) and report.find_runs([tmp_path], "success")[0].final() == 0
+    assert run.steps_to(report.REACH) == run.timesteps[2]
+    assert "final success rate with sampled actions" in report.markdown_table(report.summarize([run]), metric="sampled")
+    np.savez(npz, **arrays)
+    with pytest.raises(FileNotFoundError, match="without eval_sampled"):
+        report.find_runs([tmp_path], metric="sampled")
+
+
 def test_steps_to_reach_are_the_first_evaluation_at_the_level(tmp_path):
     # win rates per evaluation (4 episodes): 0.25, 0.75, 1.0, 0.5, 1.0 -> first >= 0.8 at the 3rd
     won = np.array([[1, 0, 0, 0], [1, 1, 1, 0], [1, 1, 1, 1], [1, 1, 0, 0], [1, 1, 1, 1]], dtype=bool)

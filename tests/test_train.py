@@ -159,6 +159,35 @@ def _wait_for(path: Path, proc: subprocess.Popen, timeout: float = 120) -> None:
         time.sleep(0.2)
 
 
+def test_eval_sampled_plays_each_evaluation_again_with_sampled_actions(tmp_path, monkeypatch):
+    """--eval-sampled: every evaluation plays as many episodes with sampled actions, saved beside the
+    greedy ones row for row; without it only greedy actions are evaluated."""
+    from stable_baselines3.common.base_class import BaseAlgorithm
+
+    greedy_flags: list[bool] = []
+    predict = BaseAlgorithm.predict
+
+    def spy(self, *args, deterministic=False, **kwargs):
+        greedy_flags.append(bool(deterministic))
+        return predict(self, *args, deterministic=deterministic, **kwargs)
+
+    monkeypatch.setattr(BaseAlgorithm, "predict", spy)
+    result = train.main(["--algo", "mat", "-n", "256", "--eval-sampled", "-f", str(tmp_path), *TINY])
+    # 2 evaluations x 2 episodes x 4 steps, once greedy and once sampled (rollouts do not call predict)
+    assert greedy_flags.count(True) == greedy_flags.count(False) == 16
+    with np.load(result["run_dir"] / "evaluations.npz") as data:
+        assert data["timesteps"].tolist() == [128, 256]
+        assert data["sampled_results"].shape == data["results"].shape == (2, 2)
+        np.testing.assert_array_equal(data["sampled_ep_lengths"], np.full((2, 2), 4))
+    assert yaml.safe_load((result["run_dir"] / "config.yml").read_text())["hyperparams"]["eval_sampled"] is True
+
+    greedy_flags.clear()
+    result = train.main(["--algo", "mat", "-n", "128", "-f", str(tmp_path), *TINY])
+    assert greedy_flags and all(greedy_flags)
+    with np.load(result["run_dir"] / "evaluations.npz") as data:
+        assert "sampled_results" not in data.files
+
+
 def test_ctrl_c_saves_checkpoint_and_resume_continues(tmp_path):
     cmd = [sys.executable, str(ROOT / "train.py"), "--algo", "rpmat", "-n", "1000000", "--save-freq", "0",
            "-f", str(tmp_path), *TINY]
@@ -209,7 +238,7 @@ def test_sigkill_loses_at_most_one_evaluation_interval(tmp_path, capsys):
     """A run killed without warning resumes (-i RUN_FOLDER) from its last evaluation's checkpoint, skipping a
     damaged newest one, and its evaluations.npz continues on the grid: no gap, no duplicate."""
     cmd = [sys.executable, str(ROOT / "train.py"), "--algo", "rpmat", "-n", "1000000", "--save-freq", "256",
-           "-f", str(tmp_path), *TINY]
+           "--eval-sampled", "-f", str(tmp_path), *TINY]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     run_dir = tmp_path / "rpmat" / "order_game_1"
     deadline = time.time() + 120
@@ -250,6 +279,7 @@ def test_sigkill_loses_at_most_one_evaluation_interval(tmp_path, capsys):
     assert _timesteps(run_dir) == list(range(128, target + 1, 128))  # strictly increasing, no gap, no duplicate
     with np.load(run_dir / "evaluations.npz") as data:
         assert data["results"].shape == (target // 128, 2)
+        assert data["sampled_results"].shape == (target // 128, 2)  # dropped and continued with the greedy rows
     # the final model supersedes the latest evaluation's checkpoint; the periodic ones stay
     left = sorted(int(experiment.CHECKPOINT_RE.match(p.name)["steps"]) for p in run_dir.glob("*_steps.zip"))
     assert left == list(range(256, target + 1, 256)) and (run_dir / "order_game.zip").is_file()

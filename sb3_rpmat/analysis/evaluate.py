@@ -72,7 +72,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     arg("--report", nargs="+", default=None, metavar="DIR",
         help="comparison report over these run folders / log roots; LABEL=DIR names DIR's runs LABEL")
     arg("--metric", choices=sorted(report.METRICS), default="return",
-        help="what the report compares: evaluation return, or success (SMAX win / GRF score rate)")
+        help="what the report compares: evaluation return, success (SMAX win / GRF score rate), or sampled "
+             "(the success rate of the same evaluations with sampled actions; runs trained with --eval-sampled)")
     arg("--no-published", action="store_true",
         help="report: leave out the papers' published curves (drawn and listed for ant8x1 and halfcheetah6x1)")
     arg("--reference", default="rpmat", metavar="ALGO",

@@ -74,7 +74,7 @@ from sb3_rpmat.analysis.scores import (
     sooner_scores,
     summarize,
 )
-from sb3_rpmat.experiment.evaluations import LAST_N, METRICS, Run, find_runs, load_run, split_label, steps_label
+from sb3_rpmat.experiment.evaluations import LAST_N, METRICS, RATES, Run, find_runs, load_run, split_label, steps_label
 
 __all__ = [
     "FORMER_NAMES", "LAST_N", "LIVENESS_COLUMNS", "LIVENESS_PLOTTED", "METRICS", "REACH", "Improvement",
@@ -123,7 +123,7 @@ def markdown_table(rows: Sequence[Row], last: int = LAST_N, metric: str = "retur
     """The paper-style table: final score mean +/- std over seeds, and IQM [95% CI]; for the success
     rate also the steps until the evaluations first reach :data:`REACH`."""
     name = METRICS[metric]
-    timed = metric == "success"
+    timed = metric in RATES
     head = f"| env | algorithm | runs | steps | final {name} (mean ± std) | IQM [95% CI] |"
     lines = [head + (f" steps to {REACH:g} (runs reaching) | steps to {REACH:g}, all runs |" if timed else ""),
              "|---|---|---|---|---|---|" + ("---|---|" if timed else "")]
@@ -196,7 +196,7 @@ def build_report(paths: Iterable[str | Path], out_dir: str | Path, last: int = L
     and, where runs logged order and role diagnostics, ``liveness.png`` into ``out_dir``.
 
     :param paths: run folders, or folders above them (``logs/``, ``logs/<algo>``)
-    :param metric: ``"return"`` or ``"success"`` (win / score rate)
+    :param metric: ``"return"``, ``"success"`` (win / score rate) or ``"sampled"`` (the same with sampled actions)
     :param published: draw and list the papers' curves for the envs that have them
     :param reference: the algorithm whose probability of improvement over the others is listed
     :param label_notes: ``{label: what it runs}`` (:func:`read_label_notes`): the report opens with them
@@ -207,7 +207,7 @@ def build_report(paths: Iterable[str | Path], out_dir: str | Path, last: int = L
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = summarize(runs, last, min_runs_iqm, seed=seed)
-    better = improvements(runs, reference, last, min_runs_iqm, seed=seed, timed=metric == "success")
+    better = improvements(runs, reference, last, min_runs_iqm, seed=seed, timed=metric in RATES)
     curves = plot_curves(runs, out / "learning_curves.png", seed=seed, metric=metric, published=published)
     profiles = plot_profiles(runs, out / "performance_profiles.png", last, seed=seed, metric=metric)
     scores = out / "final_scores.csv"
@@ -216,7 +216,7 @@ def build_report(paths: Iterable[str | Path], out_dir: str | Path, last: int = L
         writer.writerow(["env", "algo", "seed", "run", "evaluations", "last_step", f"final_last{last}",
                          f"steps_to_{REACH:g}"])
         for run in sorted(runs, key=lambda r: (r.env, r.algo, str(r.path))):
-            reached = run.steps_to(REACH) if metric == "success" else None
+            reached = run.steps_to(REACH) if metric in RATES else None
             writer.writerow([run.env, run.algo, run.seed, run.path, len(run.values), int(run.timesteps[-1]),
                              f"{run.final(last):.6g}", "" if reached is None else reached])
     others = published_table(runs, metric) if published else ""

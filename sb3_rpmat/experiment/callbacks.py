@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback
+from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_rpmat.experiment.runs import (
@@ -102,20 +103,86 @@ class SaveLatest(BaseCallback):
             self.previous = None
 
 
+#: the arrays of ``evaluations.npz`` that :class:`SampledEvaluation` adds, by the greedy array they mirror
+SAMPLED_KEYS = {"results": "sampled_results", "ep_lengths": "sampled_ep_lengths", "successes": "sampled_successes"}
+
+
+class SampledEvaluation(BaseCallback):
+    """After each greedy evaluation, as many episodes with sampled actions (and a sampled order):
+    ``sampled_results``, ``sampled_ep_lengths`` and, where the env reports a win or score,
+    ``sampled_successes`` in ``evaluations.npz``, one row per evaluation like the greedy arrays.
+
+    A greedy policy can hide what a stochastic one does: on GRF a policy that scores in a third of
+    its sampled episodes can score in none of its greedy ones (the argmax keeps the ball without
+    shooting). The greedy arrays stay the run's score; these sit beside them.
+    """
+
+    def __init__(self, eval_env: VecEnv, partial: Path, episodes: int) -> None:
+        super().__init__()
+        self.eval_env, self.partial, self.episodes = eval_env, Path(partial), episodes
+        self.history: dict[str, list[list[float]]] = {key: [] for key in SAMPLED_KEYS.values()}
+
+    def restore(self, data: Any, keep: list[int]) -> None:
+        """Continue from an earlier part of the run: the rows ``keep`` of ``data`` (an ``evaluations.npz``)."""
+        for key in self.history:
+            if key in data.files and len(data[key]) == len(data["timesteps"]):
+                self.history[key] = [list(data[key][i]) for i in keep]
+
+    def _on_step(self) -> bool:
+        successes: list[float] = []
+
+        def on_step(locals_: dict[str, Any], _globals: dict[str, Any]) -> None:
+            if locals_["done"] and locals_["info"].get("is_success") is not None:
+                successes.append(float(locals_["info"]["is_success"]))
+
+        returns, lengths = evaluate_policy(self.model, self.eval_env, n_eval_episodes=self.episodes,
+                                           deterministic=False, return_episode_rewards=True, callback=on_step)
+        self.history["sampled_results"].append(list(map(float, returns)))  # type: ignore[arg-type]
+        self.history["sampled_ep_lengths"].append(list(map(float, lengths)))  # type: ignore[arg-type]
+        if successes:
+            self.history["sampled_successes"].append(successes)
+        self.logger.record("eval/sampled_mean_reward", float(np.mean(returns)))
+        if successes:
+            self.logger.record("eval/sampled_success_rate", float(np.mean(successes)))
+        if self.partial.is_file():  # EvalCallback's file of this evaluation, not yet published
+            with np.load(self.partial) as data:
+                arrays = {key: data[key] for key in data.files}
+            arrays.update({key: np.asarray(rows) for key, rows in self.history.items() if rows})
+
+            def write(tmp: Path) -> None:
+                with open(tmp, "wb") as fh:
+                    np.savez(fh, **arrays)
+
+            atomic_write(self.partial, write)
+        return True
+
+    def last(self) -> tuple[float, float | None] | None:
+        """The latest sampled evaluation's mean return and success rate (``None`` if none yet)."""
+        if not self.history["sampled_results"]:
+            return None
+        rate = self.history["sampled_successes"]
+        return float(np.mean(self.history["sampled_results"][-1])), float(np.mean(rate[-1])) if rate else None
+
+
 class RunEvalCallback(EvalCallback):
     """``EvalCallback`` whose files are all written atomically: ``evaluations.npz`` (through
-    :class:`SaveLatest`), ``best_model.zip`` and its statistics; each evaluation also saves the latest state."""
+    :class:`SaveLatest`), ``best_model.zip`` and its statistics; each evaluation also saves the latest state.
+
+    :param sampled: after each greedy evaluation, as many episodes with sampled actions (:class:`SampledEvaluation`)
+    """
 
     def __init__(self, eval_env: VecEnv, run_dir: Path, eval_episodes: int, eval_freq: int, save_freq: int,
-                 verbose: int, after_eval: BaseCallback | None) -> None:
+                 verbose: int, after_eval: BaseCallback | None, sampled: bool = False) -> None:
         run_dir = Path(run_dir)
         partial = run_dir / ".evaluations.partial.npz"
         latest = SaveLatest(run_dir, partial, save_freq)
+        self.sampled = SampledEvaluation(eval_env, partial, eval_episodes) if sampled else None
+        first = [self.sampled] if self.sampled is not None else []
         super().__init__(
             eval_env, n_eval_episodes=eval_episodes, eval_freq=eval_freq, log_path=str(run_dir),
             best_model_save_path=None, deterministic=True, verbose=verbose,
             callback_on_new_best=_SaveBest(run_dir),
-            callback_after_eval=CallbackList([latest] + ([after_eval] if after_eval is not None else [])),
+            callback_after_eval=CallbackList(first + [latest] + ([after_eval] if after_eval is not None else [])),
         )
         self.log_path = str(partial)  # np.savez writes here; SaveLatest renames it to evaluations.npz
         self.latest = latest
@@ -160,7 +227,7 @@ class RunHooks:
         return None
 
 
-def _restore_evaluations(callback: EvalCallback, path: Path, up_to: int) -> None:
+def _restore_evaluations(callback: RunEvalCallback, path: Path, up_to: int) -> None:
     """Continue ``evaluations.npz`` (and the best score) from an earlier part of the run, dropping the
     evaluations past ``up_to`` (made after the checkpoint being resumed) from the file at once."""
     if not path.is_file():
@@ -173,13 +240,17 @@ def _restore_evaluations(callback: EvalCallback, path: Path, up_to: int) -> None
         callback.evaluations_length = [list(data["ep_lengths"][i]) for i in keep]
         if "successes" in data.files:
             callback.evaluations_successes = [list(data["successes"][i]) for i in keep]
+        if callback.sampled is not None:
+            callback.sampled.restore(data, keep)
+        kept = {key: data[key][keep] for key in SAMPLED_KEYS.values()
+                if key in data.files and len(data[key]) == len(data["timesteps"])}
     if dropped:
         successes = {"successes": callback.evaluations_successes} if callback.evaluations_successes else {}
 
         def write(tmp: Path) -> None:
             with open(tmp, "wb") as fh:
                 np.savez(fh, timesteps=callback.evaluations_timesteps, results=callback.evaluations_results,
-                         ep_lengths=callback.evaluations_length, **successes)  # type: ignore[arg-type]
+                         ep_lengths=callback.evaluations_length, **successes, **kept)  # type: ignore[arg-type]
 
         atomic_write(path, write)
     if callback.evaluations_results:
@@ -197,6 +268,7 @@ def make_callbacks(
     verbose: int = 1,
     hooks: RunHooks | None = None,
     resumed_from: Path | None = None,
+    eval_sampled: bool = False,
 ) -> tuple[CallbackList, InterruptCallback, EvalCallback | None]:
     """Checkpoints, evaluation and interrupt handling; frequencies are in env steps (divided by ``n_envs``).
 
@@ -210,6 +282,7 @@ def make_callbacks(
     :param hooks: the interrupt callback and the after-evaluation callback to use (:class:`RunHooks`)
     :param resumed_from: the checkpoint being resumed: unless it is a periodic one, the next
         evaluation's checkpoint replaces it (the run goes on from it, it holds nothing the run will lack)
+    :param eval_sampled: each evaluation also plays its episodes with sampled actions (:class:`SampledEvaluation`)
     :return: the list to pass to ``learn``, the interrupt callback, the eval callback (or ``None``)
     """
     hooks = hooks or RunHooks()
@@ -221,7 +294,7 @@ def make_callbacks(
     eval_callback = None
     if eval_env is not None and eval_freq > 0:
         eval_callback = RunEvalCallback(eval_env, run_dir, eval_episodes, max(eval_freq // n_envs, 1),
-                                        save_calls * n_envs, verbose, hooks.after_eval())
+                                        save_calls * n_envs, verbose, hooks.after_eval(), sampled=eval_sampled)
         if resume_at is not None:
             _restore_evaluations(eval_callback, run_dir / "evaluations.npz", resume_at)
         if resumed_from is not None and CHECKPOINT_RE.match(Path(resumed_from).name):

@@ -1,7 +1,9 @@
 """A run folder's evaluations read back: :class:`Run` (``evaluations.npz`` and ``config.yml``).
 
 What ``EvalCallback`` saved over a run, as one score per evaluation: the mean return, or with
-``metric="success"`` the mean success (SMAX's win, GRF's score; :data:`~sb3_rpmat.experiment.vec_env.SUCCESS_KEYS`).
+``metric="success"`` the mean success (SMAX's win, GRF's score; :data:`~sb3_rpmat.experiment.vec_env.SUCCESS_KEYS`),
+or with ``metric="sampled"`` the mean success of the same evaluations played with sampled actions
+(runs trained with ``eval_sampled``, :class:`~sb3_rpmat.experiment.callbacks.SampledEvaluation`).
 The report (:mod:`sb3_rpmat.analysis.report`) and the sweep's summary read runs through here.
 Runs are found by their ``evaluations.npz``; the algorithm, env and seed come from
 ``config.yml`` when present, else from the folder names ``<algo>/<env>_<k>``.
@@ -21,7 +23,11 @@ LAST_N = 5
 
 
 #: the scores a run can be read by, with their names in tables and axis labels
-METRICS = {"return": "return", "success": "success rate"}
+METRICS = {"return": "return", "success": "success rate", "sampled": "success rate with sampled actions"}
+#: the ``evaluations.npz`` array each metric reads
+METRIC_KEYS = {"return": "results", "success": "successes", "sampled": "sampled_successes"}
+#: the metrics that are rates in [0, 1] (tables give the steps to a level for them)
+RATES = ("success", "sampled")
 
 
 @dataclass
@@ -52,15 +58,18 @@ class Run:
 def load_run(path: Path, metric: str = "return") -> Run:
     """Read one run folder (``evaluations.npz`` plus ``config.yml`` if there).
 
-    :param metric: ``"return"`` (``results``) or ``"success"`` (``successes``)
+    :param metric: ``"return"`` (``results``), ``"success"`` (``successes``) or ``"sampled"`` (``sampled_successes``)
     """
     path = Path(path)
     if metric not in METRICS:
         raise ValueError(f"metric must be one of {', '.join(METRICS)}, got {metric!r}")
-    key = "results" if metric == "return" else "successes"
+    key = METRIC_KEYS[metric]
     with np.load(path / "evaluations.npz") as data:
         if key not in data.files:
-            raise FileNotFoundError(f"{path / 'evaluations.npz'} has no {key} (the env reports no win or score)")
+            why = "the env reports no win or score"
+            if metric == "sampled":
+                why = "the run was trained without eval_sampled, or " + why
+            raise FileNotFoundError(f"{path / 'evaluations.npz'} has no {key} ({why})")
         timesteps = np.asarray(data["timesteps"], dtype=np.int64)
         results = np.asarray(data[key], dtype=float)
     values = results.reshape(len(timesteps), -1).mean(axis=1) if len(timesteps) else np.zeros(0)

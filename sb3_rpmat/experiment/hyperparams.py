@@ -20,7 +20,7 @@ from sb3_rpmat.presets import check_kwargs, get_spec
 HYPERPARAMS_DIR = Path(__file__).resolve().parent.parent / "hyperparams"
 #: keys of a hyperparameter section that configure the experiment, not the algorithm
 EXPERIMENT_KEYS = ("n_timesteps", "n_envs", "normalize", "normalize_kwargs", "env_kwargs",
-                   "eval_freq", "eval_episodes", "save_freq")
+                   "eval_freq", "eval_episodes", "eval_sampled", "save_freq")
 #: algorithm arguments that the scripts set from their own flags
 RESERVED_KEYS = ("policy", "env", "seed", "device", "verbose", "tensorboard_log", "_init_setup_model")
 SCHEDULE_KEYS = ("learning_rate", "clip_range", "clip_range_vf")

@@ -49,6 +49,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
              "default: auto, on resume the run's own (config.yml)")
     arg("--eval-freq", type=int, default=None, help="evaluate every N env steps; <= 0 disables (default: the file's)")
     arg("--eval-episodes", type=int, default=None, help="episodes per evaluation (default: the file's)")
+    arg("--eval-sampled", action=argparse.BooleanOptionalAction, default=None,
+        help="each evaluation also plays its episodes with sampled actions, saved beside the greedy ones in "
+             "evaluations.npz (sampled_results, sampled_successes); default: the file's (on for grf_*)")
     arg("--save-freq", type=int, default=None, help="checkpoint every N env steps; <= 0 disables (default: the file's)")
     arg("-tb", "--tensorboard-log", default=None,
         help="TensorBoard root folder (default: the run folder, when tensorboard is installed)")
@@ -74,7 +77,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 #: flags a resume takes from config.yml: (flag, attribute, the config value's key, its default)
 RESUME_FIXED = (("--seed", "seed", "seed", None), ("--n-envs", "n_envs", "n_envs", 1),
                 ("--eval-freq", "eval_freq", "eval_freq", 0), ("--eval-episodes", "eval_episodes", "eval_episodes", 5),
-                ("--save-freq", "save_freq", "save_freq", 0))
+                ("--save-freq", "save_freq", "save_freq", 0), ("--eval-sampled", "eval_sampled", "eval_sampled", False))
 
 
 def resume_point(args: argparse.Namespace) -> tuple[Path, Path, dict]:
@@ -123,7 +126,7 @@ def run(args: argparse.Namespace, argv: list[str], hooks: experiment.RunHooks | 
         algo, env_name = args.algo or "rpmat", args.env or "ant8x1"
         hp = experiment.load_hyperparams(algo, env_name, args.conf_file)
         hp = experiment.merge(hp, experiment.parse_pairs(args.hyperparams))
-        for key in ("n_timesteps", "n_envs", "eval_freq", "eval_episodes", "save_freq"):
+        for key in ("n_timesteps", "n_envs", "eval_freq", "eval_episodes", "eval_sampled", "save_freq"):
             if getattr(args, key) is not None:
                 hp[key] = getattr(args, key)
         cli_env_kwargs = experiment.parse_pairs(args.env_kwargs, "--env-kwargs")
@@ -180,7 +183,7 @@ def run(args: argparse.Namespace, argv: list[str], hooks: experiment.RunHooks | 
     callback, interrupt, evaluation = experiment.make_callbacks(
         run_dir, n_envs, eval_env, eval_freq, int(hp.get("eval_episodes", 5)), save_freq,
         resume_at=done_steps if resume else None, verbose=args.verbose, hooks=hooks,
-        resumed_from=checkpoint if resume else None,
+        resumed_from=checkpoint if resume else None, eval_sampled=bool(hp.get("eval_sampled", False)),
     )
     experiment.append_command(run_dir, argv)
     what = f"{algo} on {env_name}" + (f" {env_kwargs}" if env_kwargs else "")
@@ -213,6 +216,11 @@ def run(args: argparse.Namespace, argv: list[str], hooks: experiment.RunHooks | 
         print(f"evaluations  {run_dir / 'evaluations.npz'}: {len(evaluation.evaluations_results)}, last at "
               f"{evaluation.evaluations_timesteps[-1]} steps: {rate}return {np.mean(last):.2f} "
               f"+/- {np.std(last):.2f}; best {evaluation.best_mean_reward:.2f} (best_model.zip)")
+        sampled = evaluation.sampled.last() if isinstance(evaluation, experiment.RunEvalCallback) \
+            and evaluation.sampled is not None else None
+        if sampled is not None:
+            sampled_rate = "" if sampled[1] is None else f"{experiment.success_label(env_name)} {sampled[1]:.2f}, "
+            print(f"             with sampled actions: {sampled_rate}return {sampled[0]:.2f}")
     if tensorboard_log:
         print(f"tensorboard  tensorboard --logdir {tensorboard_log}")
     print(f"evaluate     python evaluate.py {run_dir}")

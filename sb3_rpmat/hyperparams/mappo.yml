@@ -59,11 +59,15 @@ grf_3v1: &discrete_long
   normalize: false
   eval_freq: 50000
   eval_episodes: 32
+  eval_sampled: true
   learning_rate: 5.0e-4
   n_steps: 200
   batch_size: 400
   ent_coef: 0.01
 grf_counterattack_easy: *discrete_long
 grf_pass_shoot: *discrete_long
-# SMAX: the GRF settings (8 envs x 200 steps, minibatches of 400), on every smax_ map
-"smax_*": *discrete_long
+# SMAX: the GRF settings (8 envs x 200 steps, minibatches of 400), on every smax_ map, with greedy
+# evaluations only
+"smax_*":
+  <<: *discrete_long
+  eval_sampled: false

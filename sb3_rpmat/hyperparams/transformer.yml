@@ -91,11 +91,14 @@ order_game:
 # 8 envs x 200 steps = 1600 samples per update; but 5 epochs of 4 minibatches of 400 and clip 0.2,
 # not MAT's one minibatch and clip 0.05, as in the smax_ sections below (the calibration on grf_3v1:
 # docs/results.md, "Google Research Football"). The envs step in a process each (--vec-env auto).
+# Each evaluation also plays its 32 episodes with sampled actions (eval_sampled): a greedy GRF policy
+# can keep the ball without ever shooting while its sampled actions score.
 grf_3v1: &discrete_long
   n_timesteps: 5.0e6
   normalize: false
   eval_freq: 50000
   eval_episodes: 32
+  eval_sampled: true
   learning_rate: 5.0e-4
   n_steps: 200
   batch_size: 400
