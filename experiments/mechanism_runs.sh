@@ -188,7 +188,7 @@ smax_hetero() {  # SMAX 3s5z_vs_3s6z (8 against 9, two unit types: the paper's S
     done | queue
 }
 
-grf() {  # a Google Research Football scenario (MAP, default grf_3v1) at STEPS (default 1M), 32 greedy episodes
+grf() {  # a Google Research Football scenario (MAP, default grf_3v1) at STEPS (default 1M), 32 greedy episodes (and 32 with sampled actions)
     # every 50k steps, one seed of every algorithm (ALGOS, default rpmat mat mat_random mappo) before the next
     # seed; SETTING (default: the presets' own), GROUP (the results folder) and VEC_ENV (default: auto, a
     # process per env; dummy keeps each run on about one core when two run at a time) change what runs
@@ -218,7 +218,7 @@ mujoco() {  # a MaMuJoCo env (ENV, default halfcheetah6x1) at STEPS (default 300
 
 collect() {
     local group run setting algo seed out labels metric label dir reference runs notes pairs i
-    for group in ${ONLY:-order_first_n4_150k_tokens smax_3s5z_300k_tokens smax_3s5z_500k_tokens smax_3s5z_vs_3s6z_1000k_tokens halfcheetah6x1_300k_tokens order_first_n4_150k order_first_n4_150k_presets order_first_n2_40k smax_2s3z smax_3s5z_vs_3s6z_1000k smax_3s5z_vs_3s6z_2000k smax_3s5z_500k smax_2s3z_1000k grf_3v1_1000k grf_counterattack_easy_1000k halfcheetah6x1_300k halfcheetah6x1_1000k ant8x1_1000k_tokens ant8x1_1000k}; do
+    for group in ${ONLY:-order_first_n4_150k_tokens smax_3s5z_300k_tokens smax_3s5z_500k_tokens smax_3s5z_vs_3s6z_1000k_tokens halfcheetah6x1_300k_tokens order_first_n4_150k order_first_n4_150k_presets order_first_n2_40k smax_2s3z smax_3s5z_vs_3s6z_1000k smax_3s5z_vs_3s6z_2000k smax_3s5z_500k smax_2s3z_1000k grf_3v1_1000k grf_counterattack_easy_1000k grf_pass_shoot_1000k grf_pass_shoot_400k grf_pass_shoot_250k halfcheetah6x1_300k halfcheetah6x1_1000k ant8x1_1000k_tokens ant8x1_1000k}; do
         [ -d "$LOGS/$group" ] || continue
         labels=()
         # finished runs only (experiment.is_finished): a run still going has a partial evaluations.npz

@@ -160,6 +160,38 @@ def test_sampled_metric_reads_the_sampled_successes(tmp_path):
         report.find_runs([tmp_path], metric="sampled")
 
 
+def test_a_grf_report_times_the_score_rate_to_half_and_adds_the_sampled_section(tmp_path):
+    # score rates per evaluation (4 episodes), greedy 0.25 0.5 0.5 0.75 1.0 -> first >= 0.5 at the 2nd
+    greedy = np.array([[1, 0, 0, 0], [1, 1, 0, 0], [1, 1, 0, 0], [1, 1, 1, 0], [1, 1, 1, 1]], dtype=bool)
+    for k, algo in enumerate(("rpmat", "mat")):
+        run = write_run(tmp_path, algo, "grf_3v1", 1, np.zeros((5, 4)), timesteps=[10, 20, 30, 40, 50],
+                        successes=greedy if algo == "rpmat" else ~greedy)
+        with np.load(run / "evaluations.npz") as data:
+            arrays = dict(data)
+        np.savez(run / "evaluations.npz", **arrays, sampled_successes=np.roll(arrays["successes"], k, axis=0))
+    result = report.build_report([tmp_path], tmp_path / "out", metric="success", published=False, min_runs_iqm=1)
+    text = result["markdown"]
+    assert "steps to 0.5 (runs reaching)" in text and "steps to 0.8" not in text
+    greedy_table, sampled_table = text.split("## With sampled actions")
+    assert "| grf_3v1 | rpmat | 1 | 50 | 0.600 ± 0.000 |" in greedy_table and "| 20 (1/1) |" in greedy_table
+    assert "final success rate with sampled actions" in sampled_table
+    assert "| grf_3v1 | mat | 1 | 50 | 0.400 ± 0.000 |" in sampled_table  # rolled: the same rows, rate unchanged
+    assert "| grf_3v1 | mat | 1 | 50 | 0.400 ± 0.000 |" in greedy_table
+    assert result["sampled_curves"].is_file()
+    rows = (tmp_path / "out" / "final_scores.csv").read_text().splitlines()
+    assert rows[0].endswith("steps_to_0.5,final_sampled_last5") and len(rows) == 3
+    # a run without sampled evaluations: no sampled section, and its earlier figure is removed
+    write_run(tmp_path, "mappo", "grf_3v1", 1, np.zeros((5, 4)), timesteps=[10, 20, 30, 40, 50], successes=greedy)
+    result = report.build_report([tmp_path], tmp_path / "out", metric="success", published=False, min_runs_iqm=1)
+    assert "With sampled actions" not in result["markdown"] and result["sampled_curves"] is None
+    assert not (tmp_path / "out" / "learning_curves_sampled.png").exists()
+    # SMAX keeps 0.8; a report over both names the level per env
+    write_run(tmp_path, "rpmat", "smax_3m", 1, np.zeros((5, 4)), timesteps=[10, 20, 30, 40, 50], successes=greedy)
+    text = report.build_report([tmp_path], tmp_path / "out2", metric="success", published=False)["markdown"]
+    assert "steps to level (runs reaching)" in text and "Level = 0.5 on grf_3v1, 0.8 on smax_3m." in text
+    assert report.reach_level("smax_3m") == report.REACH == 0.8
+
+
 def test_steps_to_reach_are_the_first_evaluation_at_the_level(tmp_path):
     # win rates per evaluation (4 episodes): 0.25, 0.75, 1.0, 0.5, 1.0 -> first >= 0.8 at the 3rd
     won = np.array([[1, 0, 0, 0], [1, 1, 1, 0], [1, 1, 1, 1], [1, 1, 0, 0], [1, 1, 1, 1]], dtype=bool)

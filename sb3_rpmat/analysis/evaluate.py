@@ -112,7 +112,7 @@ def run(args: argparse.Namespace) -> dict:
         except (FileNotFoundError, ImportError) as exc:  # no runs; matplotlib or rliable missing
             raise ExperimentError(str(exc)) from None
         print(built["markdown"])
-        for key in ("report", "curves", "profiles", "scores", "liveness"):
+        for key in ("report", "curves", "profiles", "scores", "liveness", "sampled_curves"):
             if built[key] is not None:
                 print(f"wrote {built[key]}")
         return built

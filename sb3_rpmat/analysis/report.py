@@ -28,7 +28,8 @@ this module writes the tables and the report, and offers the parts' names as wel
 
 The score is the evaluation return, or with ``metric="success"`` the success rate that
 ``EvalCallback`` saves as ``successes`` (train.py maps SMAX's ``won`` and GRF's ``score`` to it):
-the paper's SMAC win rate and GRF score rate.
+the paper's SMAC win rate and GRF score rate, timed to 0.8 (GRF: 0.5, :func:`reach_level`); with
+``metric="sampled"`` the same rate in the evaluations replayed with sampled actions (``--eval-sampled``).
 
 A labels file (:func:`read_label_notes`: a CSV of ``label,description``) says what each label
 runs; the report then opens with that table, so that a reader of ``report.md`` alone knows which
@@ -60,6 +61,7 @@ from sb3_rpmat.analysis.report_stats import pooled_iqm_ci
 from sb3_rpmat.analysis.scores import (
     FORMER_NAMES,
     REACH,
+    REACH_BY_PREFIX,
     Improvement,
     Row,
     align,
@@ -68,7 +70,9 @@ from sb3_rpmat.analysis.scores import (
     final_scores,
     improvements,
     iqm,
+    levels_label,
     mean_steps_label,
+    reach_level,
     reach_text,
     reference_name,
     sooner_scores,
@@ -77,12 +81,13 @@ from sb3_rpmat.analysis.scores import (
 from sb3_rpmat.experiment.evaluations import LAST_N, METRICS, RATES, Run, find_runs, load_run, split_label, steps_label
 
 __all__ = [
-    "FORMER_NAMES", "LAST_N", "LIVENESS_COLUMNS", "LIVENESS_PLOTTED", "METRICS", "REACH", "Improvement",
-    "LivenessGroups", "Row", "Run", "align", "build_report", "capped_reach", "capped_reach_text", "find_runs",
-    "final_scores", "improvement_table", "improvements", "iqm", "label_table", "liveness_curves", "liveness_groups",
-    "liveness_table", "load_run", "markdown_table", "mean_steps_label", "plot_curves", "plot_liveness",
-    "plot_profiles", "pooled_iqm_ci", "published_table", "reach_text", "read_label_notes", "reference_name",
-    "sooner_scores", "split_label", "steps_label", "summarize",
+    "FORMER_NAMES", "LAST_N", "LIVENESS_COLUMNS", "LIVENESS_PLOTTED", "METRICS", "RATES", "REACH",
+    "REACH_BY_PREFIX", "Improvement", "LivenessGroups", "Row", "Run", "align", "build_report", "capped_reach",
+    "capped_reach_text", "find_runs", "final_scores", "improvement_table", "improvements", "iqm", "label_table",
+    "liveness_curves", "liveness_groups", "levels_label", "liveness_table", "load_run", "markdown_table",
+    "mean_steps_label", "plot_curves", "plot_liveness", "plot_profiles", "pooled_iqm_ci", "published_table",
+    "reach_level", "reach_text", "read_label_notes", "reference_name", "sampled_runs", "sooner_scores",
+    "split_label", "steps_label", "summarize",
 ]
 
 
@@ -121,11 +126,13 @@ def label_table(runs: Sequence[Run], notes: dict[str, str]) -> str:
 
 def markdown_table(rows: Sequence[Row], last: int = LAST_N, metric: str = "return") -> str:
     """The paper-style table: final score mean +/- std over seeds, and IQM [95% CI]; for the success
-    rate also the steps until the evaluations first reach :data:`REACH`."""
+    rate also the steps until the evaluations first reach the env's level (:func:`reach_level`:
+    0.8, GRF's score rate 0.5)."""
     name = METRICS[metric]
     timed = metric in RATES
+    level = levels_label(r.env for r in rows)
     head = f"| env | algorithm | runs | steps | final {name} (mean ± std) | IQM [95% CI] |"
-    lines = [head + (f" steps to {REACH:g} (runs reaching) | steps to {REACH:g}, all runs |" if timed else ""),
+    lines = [head + (f" steps to {level} (runs reaching) | steps to {level}, all runs |" if timed else ""),
              "|---|---|---|---|---|---|" + ("---|---|" if timed else "")]
     for r in rows:
         steps = f"{r.steps[0]:,}" if r.steps[0] == r.steps[1] else f"{r.steps[0]:,}–{r.steps[1]:,}"
@@ -137,9 +144,12 @@ def markdown_table(rows: Sequence[Row], last: int = LAST_N, metric: str = "retur
               f"IQM = interquartile mean of the runs' last {last} evaluations pooled, with rliable's stratified "
               "bootstrap 95% CI (percentile) over resampled runs (shown from 3 runs)."]
     if timed:
-        lines.append(f"Steps to {REACH:g} = env steps of a run's first evaluation at {REACH:g} or more, averaged "
+        lines.append(f"Steps to {level} = env steps of a run's first evaluation at {level} or more, averaged "
                      "over the runs that got there; all runs: averaged over every run, one that never got there "
                      "counting at its last evaluation step (≥: a lower bound).")
+        if level == "level":
+            envs = sorted({r.env for r in rows})
+            lines.append("Level = " + ", ".join(f"{reach_level(env):g} on {env}" for env in envs) + ".")
     if any(r.short for r in rows):
         lines.append(f"† some runs have fewer than {last} evaluations: their final {name} averages all they have.")
     return "\n".join(lines)
@@ -150,8 +160,9 @@ def improvement_table(items: Sequence[Improvement], last: int = LAST_N) -> str:
     if not items:
         return ""
     timed = any(i.sooner is not None for i in items)
+    level = levels_label(i.env for i in items)
     lines = ["| env | algorithm | vs | runs | P(algorithm > vs) [95% CI] |"
-             + (f" P(algorithm reaches {REACH:g} sooner) [95% CI] |" if timed else ""),
+             + (f" P(algorithm reaches {level} sooner) [95% CI] |" if timed else ""),
              "|---|---|---|---|---|" + ("---|" if timed else "")]
     for i in items:
         line = (f"| {i.env} | {i.algo} | {i.other} | {i.n_runs[0]} vs {i.n_runs[1]} | "
@@ -164,7 +175,7 @@ def improvement_table(items: Sequence[Improvement], last: int = LAST_N) -> str:
               "stratified bootstrap 95% CI (runs of each resampled independently; shown from 3 runs each). "
               "0.5 = no difference."]
     if timed:
-        lines.append(f"Reaching {REACH:g} sooner: the same on each run's steps to its first evaluation at {REACH:g} or "
+        lines.append(f"Reaching {level} sooner: the same on each run's steps to its first evaluation at {level} or "
                      "more, up to the shorter budget of the two; two runs that both missed it by then tie.")
     return "\n".join(lines)
 
@@ -193,7 +204,9 @@ def build_report(paths: Iterable[str | Path], out_dir: str | Path, last: int = L
                  reference: str = "rpmat", label_notes: dict[str, str] | None = None
                  ) -> dict[str, Path | str | list | None]:
     """Write ``report.md``, ``learning_curves.png``, ``performance_profiles.png``, ``final_scores.csv``
-    and, where runs logged order and role diagnostics, ``liveness.png`` into ``out_dir``.
+    and, where runs logged order and role diagnostics, ``liveness.png`` into ``out_dir``. With the
+    success rate, where every run also has one with sampled actions (``--eval-sampled``), the report
+    ends with that rate's table, probabilities and ``learning_curves_sampled.png``.
 
     :param paths: run folders, or folders above them (``logs/``, ``logs/<algo>``)
     :param metric: ``"return"``, ``"success"`` (win / score rate) or ``"sampled"`` (the same with sampled actions)
@@ -201,8 +214,9 @@ def build_report(paths: Iterable[str | Path], out_dir: str | Path, last: int = L
     :param reference: the algorithm whose probability of improvement over the others is listed
     :param label_notes: ``{label: what it runs}`` (:func:`read_label_notes`): the report opens with them
     :return: ``{"markdown": text, "rows": rows, "improvements": list, "report": path, "curves": path,
-        "profiles": path, "scores": path, "liveness": path or None}``
+        "profiles": path, "scores": path, "liveness": path or None, "sampled_curves": path or None}``
     """
+    paths = list(paths)
     runs = find_runs(paths, metric)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -210,17 +224,35 @@ def build_report(paths: Iterable[str | Path], out_dir: str | Path, last: int = L
     better = improvements(runs, reference, last, min_runs_iqm, seed=seed, timed=metric in RATES)
     curves = plot_curves(runs, out / "learning_curves.png", seed=seed, metric=metric, published=published)
     profiles = plot_profiles(runs, out / "performance_profiles.png", last, seed=seed, metric=metric)
+    sampled = sampled_runs(paths) if metric == "success" else []
+    finals_sampled = {run.path: run.final(last) for run in sampled}
     scores = out / "final_scores.csv"
     with open(scores, "w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(["env", "algo", "seed", "run", "evaluations", "last_step", f"final_last{last}",
-                         f"steps_to_{REACH:g}"])
+                         f"steps_to_{levels_label(r.env for r in runs)}"]
+                        + ([f"final_sampled_last{last}"] if sampled else []))
         for run in sorted(runs, key=lambda r: (r.env, r.algo, str(r.path))):
-            reached = run.steps_to(REACH) if metric in RATES else None
+            reached = run.steps_to(reach_level(run.env)) if metric in RATES else None
             writer.writerow([run.env, run.algo, run.seed, run.path, len(run.values), int(run.timesteps[-1]),
-                             f"{run.final(last):.6g}", "" if reached is None else reached])
+                             f"{run.final(last):.6g}", "" if reached is None else reached]
+                            + ([f"{finals_sampled[run.path]:.6g}"] if sampled else []))
     others = published_table(runs, metric) if published else ""
     better_text = improvement_table(better, last)
+    sampled_text: list[str] = []
+    sampled_curves = out / "learning_curves_sampled.png"
+    if sampled:
+        plot_curves(sampled, sampled_curves, seed=seed, metric="sampled", published=False)
+        sampled_better = improvement_table(improvements(sampled, reference, last, min_runs_iqm, seed=seed,
+                                                        timed=True), last)
+        sampled_text = ["## With sampled actions", "",
+                        "The same evaluations played a second time with sampled actions (`--eval-sampled`): a "
+                        "greedy policy can hold a score rate of 0 while its sampled actions score.", "",
+                        markdown_table(summarize(sampled, last, min_runs_iqm, seed=seed), last, "sampled"), "",
+                        *([sampled_better, ""] if sampled_better else []),
+                        f"![learning curves, sampled actions]({sampled_curves.name})", ""]
+    else:
+        sampled_curves.unlink(missing_ok=True)  # from an earlier report of other runs
     groups = liveness_groups(runs)  # each run's diagnostics, read once for the table and the plot
     alive = liveness_table(runs, last, groups)
     alive_plot = plot_liveness(runs, out / "liveness.png", groups)
@@ -231,8 +263,19 @@ def build_report(paths: Iterable[str | Path], out_dir: str | Path, last: int = L
                       *([better_text, ""] if better_text else []), *([alive, ""] if alive else []),
                       *([others, ""] if others else []),
                       f"![learning curves]({curves.name})", "", f"![performance profiles]({profiles.name})", "",
-                      *([f"![order and role diagnostics]({alive_plot.name})", ""] if alive_plot else [])])
+                      *([f"![order and role diagnostics]({alive_plot.name})", ""] if alive_plot else []),
+                      *sampled_text])
     report = out / "report.md"
     report.write_text(text)
     return {"markdown": text, "rows": rows, "improvements": better, "report": report, "curves": curves,
-            "profiles": profiles, "scores": scores, "liveness": alive_plot}
+            "profiles": profiles, "scores": scores, "liveness": alive_plot,
+            "sampled_curves": sampled_curves if sampled else None}
+
+
+def sampled_runs(paths: Iterable[str | Path]) -> list[Run]:
+    """The runs below ``paths`` read by their success rate with sampled actions, or ``[]`` unless every
+    run has one (runs trained with ``--eval-sampled`` on an env that reports a win or score)."""
+    try:
+        return find_runs(paths, "sampled")
+    except FileNotFoundError:
+        return []

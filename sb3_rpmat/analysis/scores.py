@@ -14,6 +14,20 @@ from sb3_rpmat.experiment.evaluations import LAST_N, Run, steps_label
 
 #: The success rate whose first reach the report times (the "steps to 0.8" of the SMAX tables).
 REACH = 0.8
+#: Other levels by env name prefix: GRF's score rate is timed to 0.5, as its published curves are read.
+REACH_BY_PREFIX = {"grf_": 0.5}
+
+
+def reach_level(env: str) -> float:
+    """The success rate whose first reach is timed on ``env``: :data:`REACH` unless
+    :data:`REACH_BY_PREFIX` names another for its prefix."""
+    return next((level for prefix, level in REACH_BY_PREFIX.items() if env.startswith(prefix)), REACH)
+
+
+def levels_label(envs: Iterable[str]) -> str:
+    """The timed level of these envs for a header: ``"0.8"``, or ``"level"`` where they differ."""
+    levels = sorted({reach_level(env) for env in envs})
+    return f"{levels[0]:g}" if len(levels) == 1 else "level"
 
 
 def iqm(scores: np.ndarray, axis: int = -1) -> np.ndarray:
@@ -48,7 +62,7 @@ class Row:
     ci: tuple[float, float] | None
     short: bool  # some run has fewer than LAST_N evaluations
     scores: list[float]
-    reach: list[int | None]  # each run's steps to REACH (Run.steps_to)
+    reach: list[int | None]  # each run's steps to the env's level (reach_level, Run.steps_to)
     budgets: list[int] = field(default_factory=list)  # each run's last evaluation step
 
 
@@ -70,7 +84,7 @@ def summarize(runs: Sequence[Run], last: int = LAST_N, min_runs_iqm: int = 3, n_
             env, algo, len(scores), (min(last_steps), max(last_steps)),
             float(scores.mean()), float(scores.std()), estimate, ci,
             any(len(r.values) < last for r in members), scores.tolist(),
-            [r.steps_to(REACH) for r in members], last_steps,
+            [r.steps_to(reach_level(env)) for r in members], last_steps,
         ))
     return rows
 
@@ -81,7 +95,7 @@ def mean_steps_label(steps: float) -> str:
 
 
 def reach_text(reach: Sequence[int | None]) -> str:
-    """``"312k (3/3)"``: the mean steps to :data:`REACH` over the runs that reached it, and how many did."""
+    """``"312k (3/3)"``: the mean steps to the level over the runs that reached it, and how many did."""
     hit = [x for x in reach if x is not None]
     if not hit:
         return f"— (0/{len(reach)})"
@@ -90,7 +104,7 @@ def reach_text(reach: Sequence[int | None]) -> str:
 
 
 def capped_reach(reach: Sequence[int | None], budgets: Sequence[int]) -> tuple[float, bool]:
-    """The mean steps to :data:`REACH` over every run, a run that never reached it counting at its
+    """The mean steps to the level over every run, a run that never reached it counting at its
     last evaluation step (a restricted mean: a lower bound where some run did not reach it).
 
     :return: ``(mean, some run did not reach it)``
@@ -102,7 +116,7 @@ def capped_reach(reach: Sequence[int | None], budgets: Sequence[int]) -> tuple[f
 
 
 def capped_reach_text(reach: Sequence[int | None], budgets: Sequence[int]) -> str:
-    """``"758k"``, or ``"≥ 758k"`` where some run never reached :data:`REACH` (:func:`capped_reach`)."""
+    """``"758k"``, or ``"≥ 758k"`` where some run never reached the level (:func:`capped_reach`)."""
     steps, censored = capped_reach(reach, budgets)
     return ("≥ " if censored else "") + mean_steps_label(steps)
 
@@ -117,17 +131,17 @@ class Improvement:
     n_runs: tuple[int, int]  # runs of algo, runs of other
     probability: float
     ci: tuple[float, float]
-    #: ``P(a run of algo first reaches REACH sooner than a run of other)`` and its CI, for the success rate
+    #: ``P(a run of algo first reaches the env's level sooner than a run of other)`` and its CI, for the success rate
     sooner: tuple[float, tuple[float, float]] | None = None
 
 
 def sooner_scores(runs: Sequence[Run], horizon: int) -> np.ndarray:
-    """Each run's steps to :data:`REACH`, negated so that sooner is higher, with a run that had not
-    reached it by ``horizon`` (the shorter budget of the two sides compared) counted at ``horizon``:
-    two runs that both missed it tie."""
+    """Each run's steps to its env's level (:func:`reach_level`), negated so that sooner is higher,
+    with a run that had not reached it by ``horizon`` (the shorter budget of the two sides compared)
+    counted at ``horizon``: two runs that both missed it tie."""
     steps = []
     for run in runs:
-        hit = run.steps_to(REACH)
+        hit = run.steps_to(reach_level(run.env))
         steps.append(horizon if hit is None or hit > horizon else hit)
     return -np.asarray(steps, dtype=float)
 
@@ -155,7 +169,7 @@ def improvements(runs: Sequence[Run], reference: str = "rpmat", last: int = LAST
     """``P(reference > other)`` on each env, for every other algorithm with ``min_runs`` runs (as the
     reference), on the runs' final scores (:func:`sb3_rpmat.analysis.report_stats.improvement`).
 
-    :param timed: also ``P(reference reaches REACH sooner)`` (:func:`sooner_scores`; the success rate)
+    :param timed: also ``P(reference reaches the level sooner)`` (:func:`sooner_scores`; the success rate)
     """
     out = []
     for env in sorted({r.env for r in runs}):
