@@ -150,7 +150,7 @@ class RPMATPolicy(ActorCriticPolicy):
         roles. Actions stay the greedy ones. ``()`` (default): everything greedy. Greedy orders and
         noise-free roles are inputs training may rarely see (``order/greedy_share``); keeping them
         sampled evaluates the policy on the inputs it was trained on. :meth:`set_sample_when_greedy`
-        changes it on a loaded model.
+        changes it on a loaded model; :meth:`set_greedy_when_sampled` is its converse for sampled actions.
 
     The class defaults are those of the ``rpmat`` preset (:mod:`sb3_rpmat.presets`, the default
     section of ``hyperparams/rpmat.yml``).
@@ -235,6 +235,7 @@ class RPMATPolicy(ActorCriticPolicy):
         self.score_form, self.role_assign = score_form, role_assign
         self.encoder_rank_grad = bool(encoder_rank_grad)
         self.set_sample_when_greedy(sample_when_greedy)
+        self.greedy_when_sampled: tuple[str, ...] = ()
         super().__init__(
             observation_space,
             action_space,
@@ -344,6 +345,19 @@ class RPMATPolicy(ActorCriticPolicy):
             raise ValueError(f"sample_when_greedy takes parts of {GREEDY_SAMPLED}, got {', '.join(map(repr, unknown))}")
         self.sample_when_greedy = tuple(part for part in GREEDY_SAMPLED if part in parts)
 
+    def set_greedy_when_sampled(self, parts: tuple[str, ...] | list[str]) -> None:
+        """What is picked greedily while the actions are sampled (``deterministic=False``), a subset of
+        :data:`GREEDY_SAMPLED` (``()``, the default: everything sampled, as in training). An analysis
+        knob, not saved with the model: ``("order",)`` plays sampled actions in the greedy order, to
+        compare with the sampled order where greedy actions score nothing (``experiments/order_gap.py``)."""
+        if isinstance(parts, str):
+            parts = (parts,)
+        unknown = sorted(set(parts) - set(GREEDY_SAMPLED))
+        if unknown:
+            raise ValueError(f"greedy_when_sampled takes parts of {GREEDY_SAMPLED}, "
+                             f"got {', '.join(map(repr, unknown))}")
+        self.greedy_when_sampled = tuple(part for part in GREEDY_SAMPLED if part in parts)
+
     # role memory (sb3_rpmat.role_memory) -----------------------------------------------------
     def advance_memory(
         self, memory: RoleMemory | None, obs: th.Tensor, episode_start: th.Tensor | None
@@ -436,7 +450,10 @@ class RPMATPolicy(ActorCriticPolicy):
             return self._act(obs, memory, deterministic)
 
     def _act(self, obs: TensorDict, memory: RoleMemory | None, deterministic: bool) -> ActOutput:
-        sample_roles = not deterministic or "roles" in self.sample_when_greedy
+        if deterministic:
+            sample_roles = "roles" in self.sample_when_greedy
+        else:
+            sample_roles = "roles" not in self.greedy_when_sampled
         o_hat, values, g, role, role_noise, scores = self._encode(obs, memory, None, sample_roles)
         batch = o_hat.shape[0]
         dist = self._order_distribution(scores, obs["alive"])
@@ -444,7 +461,8 @@ class RPMATPolicy(ActorCriticPolicy):
             order = self._fixed_order(batch, o_hat.device)
             order_log_prob = o_hat.new_zeros(batch)
         else:  # MAT-Random's order stays random when actions are greedy: that is the ablation
-            greedy_order = deterministic and self.order_mode != "random" and "order" not in self.sample_when_greedy
+            picked = "order" not in self.sample_when_greedy if deterministic else "order" in self.greedy_when_sampled
+            greedy_order = picked and self.order_mode != "random"
             order = dist.get_order(greedy_order)
             order_log_prob = dist.log_prob(order, self.rank_places)
         ident = self._identities(o_hat, g)

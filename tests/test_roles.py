@@ -184,6 +184,33 @@ def test_greedy_acting_keeps_the_named_parts_sampled_and_the_actions_greedy(env_
         policy.set_sample_when_greedy(("actions",))
 
 
+def test_sampled_acting_keeps_the_named_parts_greedy_and_the_actions_sampled(monkeypatch):
+    model = _small(policy_kwargs=dict(score_scale=0.1))  # near-uniform orders
+    model.learn(32)
+    policy = model.policy
+    obs = {k: th.as_tensor(v[:1]).expand(16, *v.shape[1:]) for k, v in model.rollout_buffer.observations.items()}
+    decoded = []
+    generate = policy.decoder.generate
+    monkeypatch.setattr(policy.decoder, "generate", lambda *a, **k: decoded.append(a[3]) or generate(*a, **k))
+
+    def distinct(parts: tuple[str, ...]) -> tuple[int, int]:  # distinct orders, distinct role vectors in 16 copies
+        policy.set_greedy_when_sampled(parts)
+        th.manual_seed(0)
+        out = policy.act(obs, deterministic=False)
+        return len({tuple(o) for o in out.order.tolist()}), len({tuple(g.flatten().tolist()) for g in out.roles})
+
+    orders, roles = distinct(())
+    assert orders > 1 and roles > 1  # as in training
+    orders, roles = distinct(("order",))
+    assert orders == 1 and roles > 1
+    greedy, sampled = policy.act(obs, deterministic=True), policy.act(obs, deterministic=False)
+    assert greedy.order[0].tolist() == sampled.order[0].tolist()  # the greedy order itself
+    assert distinct(("order", "roles")) == (1, 1)
+    assert decoded == [False, False, True, False, False]  # the actions stay sampled (greedy only when asked)
+    with pytest.raises(ValueError, match="greedy_when_sampled takes parts of"):
+        policy.set_greedy_when_sampled(("actions",))
+
+
 def test_sample_when_greedy_is_saved_with_the_model(tmp_path):
     model = _small(policy_kwargs=dict(sample_when_greedy=["roles", "order"]))
     assert model.policy.sample_when_greedy == ("order", "roles")  # in GREEDY_SAMPLED's order
