@@ -8,6 +8,10 @@ episode of every env, placed by the env steps taken when it ended: the sum of th
 episodes the envs had finished by then). Training episodes are many more than the 32 of an
 evaluation, so their mean moves less from one window to the next.
 
+Runs trained with ``--eval-sampled`` (GRF's default) add two columns: the score rate of the same
+evaluation played with sampled actions, and the share of the window's training episodes that
+scored (a return above :data:`GOAL_RETURN`).
+
     python experiments/grf_calibration.py mat_1mb_clip0.05=results/grf_3v1_calibration/seeds/mat_1mb_clip0.05/mat_s0 \\
         mat_4mb_clip0.2=results/grf_3v1_calibration/seeds/mat_4mb_clip0.2/mat_s0 --out results/grf_3v1_calibration
 """
@@ -19,6 +23,10 @@ import csv
 from pathlib import Path
 
 import numpy as np
+
+#: a training episode's return above this means a goal: the goal's +1 on top of the checkpoint
+#: rewards (at most 1 without a goal; a goal collects the checkpoints not yet passed)
+GOAL_RETURN = 1.5
 
 
 def training_episodes(folder: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -59,12 +67,16 @@ def rows(folder: Path, window: int, until: int) -> list[dict[str, float]]:
         at = np.flatnonzero(evals["timesteps"] == end)
         inside = (steps > end - window) & (steps <= end)
         row = {"step": end, "train_return": float(returns[inside].mean()) if inside.any() else float("nan"),
-               "train_episodes": int(inside.sum()), "eval_score": float("nan"), "eval_return": float("nan")}
+               "train_episodes": int(inside.sum()), "eval_score": float("nan"), "eval_return": float("nan"),
+               "sampled_score": float("nan"),
+               "train_goals": float((returns[inside] > GOAL_RETURN).mean()) if inside.any() else float("nan")}
         if len(at):
             i = int(at[0])
             row["eval_return"] = float(evals["results"][i].mean())
             if "successes" in evals:
                 row["eval_score"] = float(evals["successes"][i].mean())
+            if "sampled_successes" in evals and len(evals["sampled_successes"]) == len(evals["timesteps"]):
+                row["sampled_score"] = float(evals["sampled_successes"][i].mean())
         out.append(row)
     return out
 
@@ -82,14 +94,18 @@ def main() -> None:
         if not sep:
             raise SystemExit(f"expected label=folder, got {spec!r}")
         table[label] = rows(Path(path), args.window, args.until)
-    head = "| step | " + " | ".join(f"{lb}: eval score, eval return, train return" for lb in table) + " |"
+    # the columns: with sampled evaluations, also their score and the training episodes' goals
+    sampled = any(not np.isnan(r["sampled_score"]) for t in table.values() for r in t)
+    keys = ["eval_score", "sampled_score", "eval_return", "train_return", "train_goals"] if sampled \
+        else ["eval_score", "eval_return", "train_return"]
+    names = {"eval_score": "eval score", "sampled_score": "sampled score", "eval_return": "eval return",
+             "train_return": "train return", "train_goals": "train goals"}
+    head = "| step | " + " | ".join(f"{lb}: " + ", ".join(names[k] for k in keys) for lb in table) + " |"
     lines = [head, "|---|" + "---|" * len(table)]
     for i in range(len(next(iter(table.values())))):
-        cells = [f"{t[i]['eval_score']:.3f}, {t[i]['eval_return']:.3f}, {t[i]['train_return']:.3f}"
-                 for t in table.values()]
+        cells = [", ".join(f"{t[i][k]:.3f}" for k in keys) for t in table.values()]
         lines.append(f"| {next(iter(table.values()))[i]['step'] // 1000}k | " + " | ".join(cells) + " |")
-    means = [f"{np.nanmean([r['eval_score'] for r in t]):.3f}, {np.nanmean([r['eval_return'] for r in t]):.3f}, "
-             f"{np.nanmean([r['train_return'] for r in t]):.3f}" for t in table.values()]
+    means = [", ".join(f"{np.nanmean([r[k] for r in t]):.3f}" for k in keys) for t in table.values()]
     lines.append("| mean | " + " | ".join(means) + " |")
     text = "\n".join(lines)
     print(text)
@@ -98,11 +114,12 @@ def main() -> None:
         (args.out / "calibration.md").write_text(text + "\n")
         with (args.out / "calibration.csv").open("w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(["label", "step", "eval_score", "eval_return", "train_return", "train_episodes"])
+            extra = ["sampled_score", "train_goals"] if sampled else []
+            w.writerow(["label", "step", "eval_score", "eval_return", "train_return", "train_episodes", *extra])
             for label, t in table.items():
                 for r in t:
                     w.writerow([label, r["step"], r["eval_score"], r["eval_return"], r["train_return"],
-                                r["train_episodes"]])
+                                r["train_episodes"], *(r[k] for k in extra)])
 
 
 if __name__ == "__main__":
