@@ -149,6 +149,22 @@ def test_progress_shows_return_and_win_rate(capsys, monkeypatch):
     assert "rollout/" not in "".join(lines)  # verbose 0: no SB3 table
 
 
+def test_progress_shows_the_latest_evaluations_win_rates():
+    from types import SimpleNamespace
+
+    from sb3_rpmat.experiment.callbacks import SampledEvaluation
+
+    sampled = SampledEvaluation(None, Path("unused.npz"), 4)  # type: ignore[arg-type]
+    evaluation = SimpleNamespace(evaluations_results=[[1.0, 3.0]], evaluations_successes=[[0.0, 0.0]],
+                                 sampled=sampled)
+    callback = experiment.TrainingProgress(evaluation)  # type: ignore[arg-type]
+    callback.model = SimpleNamespace(ep_info_buffer=[], ep_success_buffer=[])
+    assert callback.postfix() == {"eval": 2.0, "eval_win": 0.0}
+    sampled.history["sampled_results"].append([1.0, 2.0])
+    sampled.history["sampled_successes"].append([1.0, 0.0])
+    assert callback.postfix() == {"eval": 2.0, "eval_win": 0.0, "sampled_win": 0.5}
+
+
 def _wait_for(path: Path, proc: subprocess.Popen, timeout: float = 120) -> None:
     deadline = time.time() + timeout
     while not path.exists():

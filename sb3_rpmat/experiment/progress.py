@@ -82,7 +82,8 @@ class Progress:
 class TrainingProgress(BaseCallback):
     """The training progress: env steps out of the run's total, with the latest mean training episode
     return (SB3's ``ep_rew_mean``), win rate (``is_success`` of the env's won / score, when it reports one)
-    and evaluation return.
+    and the latest evaluation's return, win rate (``eval_win``) and, with ``--eval-sampled``, the win
+    rate with sampled actions (``sampled_win``).
 
     :param evaluation: the run's ``EvalCallback`` (its last mean return is shown), or ``None``
     :param interval: seconds between plain lines when the output is not a terminal
@@ -100,7 +101,7 @@ class TrainingProgress(BaseCallback):
         self.progress = Progress(total, "steps", initial=self._seen, interval=self.interval)
 
     def postfix(self) -> dict[str, float]:
-        """``return``, ``win`` and ``eval`` as far as known."""
+        """``return``, ``win``, ``eval``, ``eval_win`` and ``sampled_win`` as far as known."""
         values: dict[str, float] = {}
         if self.model.ep_info_buffer:
             values["return"] = float(np.mean([info["r"] for info in self.model.ep_info_buffer]))
@@ -108,6 +109,12 @@ class TrainingProgress(BaseCallback):
             values["win"] = float(np.mean(self.model.ep_success_buffer))
         if self.evaluation is not None and self.evaluation.evaluations_results:
             values["eval"] = float(np.mean(self.evaluation.evaluations_results[-1]))
+            if self.evaluation.evaluations_successes:
+                values["eval_win"] = float(np.mean(self.evaluation.evaluations_successes[-1]))
+            sampled = getattr(self.evaluation, "sampled", None)
+            last = sampled.last() if sampled is not None else None
+            if last is not None and last[1] is not None:
+                values["sampled_win"] = last[1]
         return values
 
     def _on_step(self) -> bool:
