@@ -157,21 +157,33 @@ def test_acting_greedily_with_hard_roles_feeds_rgca_one_hots():
         assert th.equal(roles.sum(-1), th.ones(roles.shape[:2])) and set(roles.unique().tolist()) <= {0.0, 1.0}
 
 
-@pytest.mark.parametrize("env_kind", ["discrete", "continuous"])
-def test_greedy_acting_keeps_the_named_parts_sampled_and_the_actions_greedy(env_kind, monkeypatch):
-    model = _small(env_kind=env_kind, policy_kwargs=dict(score_scale=0.1))  # near-uniform orders
+def _acting_probe(monkeypatch, env_kind: str = "discrete"):
+    """A briefly trained policy with near-uniform orders, 16 copies of one observation, and the list
+    that records the ``deterministic`` flag of each decoding."""
+    model = _small(env_kind=env_kind, policy_kwargs=dict(score_scale=0.1))
     model.learn(32)
     policy = model.policy
     obs = {k: th.as_tensor(v[:1]).expand(16, *v.shape[1:]) for k, v in model.rollout_buffer.observations.items()}
-    decoded = []
+    decoded: list[bool] = []
     generate = policy.decoder.generate
     monkeypatch.setattr(policy.decoder, "generate", lambda *a, **k: decoded.append(a[3]) or generate(*a, **k))
+    return policy, obs, decoded
 
-    def distinct(parts: tuple[str, ...]) -> tuple[int, int]:  # distinct orders, distinct role vectors in 16 copies
+
+def _distinct(policy, obs, deterministic: bool) -> tuple[int, int]:
+    """Distinct orders and distinct role vectors among the 16 copies, from a fixed seed."""
+    th.manual_seed(0)
+    out = policy.act(obs, deterministic=deterministic)
+    return len({tuple(o) for o in out.order.tolist()}), len({tuple(g.flatten().tolist()) for g in out.roles})
+
+
+@pytest.mark.parametrize("env_kind", ["discrete", "continuous"])
+def test_greedy_acting_keeps_the_named_parts_sampled_and_the_actions_greedy(env_kind, monkeypatch):
+    policy, obs, decoded = _acting_probe(monkeypatch, env_kind)
+
+    def distinct(parts: tuple[str, ...]) -> tuple[int, int]:
         policy.set_sample_when_greedy(parts)
-        th.manual_seed(0)
-        out = policy.act(obs, deterministic=True)
-        return len({tuple(o) for o in out.order.tolist()}), len({tuple(g.flatten().tolist()) for g in out.roles})
+        return _distinct(policy, obs, deterministic=True)
 
     assert distinct(()) == (1, 1)
     orders, roles = distinct(("order",))
@@ -185,19 +197,11 @@ def test_greedy_acting_keeps_the_named_parts_sampled_and_the_actions_greedy(env_
 
 
 def test_sampled_acting_keeps_the_named_parts_greedy_and_the_actions_sampled(monkeypatch):
-    model = _small(policy_kwargs=dict(score_scale=0.1))  # near-uniform orders
-    model.learn(32)
-    policy = model.policy
-    obs = {k: th.as_tensor(v[:1]).expand(16, *v.shape[1:]) for k, v in model.rollout_buffer.observations.items()}
-    decoded = []
-    generate = policy.decoder.generate
-    monkeypatch.setattr(policy.decoder, "generate", lambda *a, **k: decoded.append(a[3]) or generate(*a, **k))
+    policy, obs, decoded = _acting_probe(monkeypatch)
 
-    def distinct(parts: tuple[str, ...]) -> tuple[int, int]:  # distinct orders, distinct role vectors in 16 copies
+    def distinct(parts: tuple[str, ...]) -> tuple[int, int]:
         policy.set_greedy_when_sampled(parts)
-        th.manual_seed(0)
-        out = policy.act(obs, deterministic=False)
-        return len({tuple(o) for o in out.order.tolist()}), len({tuple(g.flatten().tolist()) for g in out.roles})
+        return _distinct(policy, obs, deterministic=False)
 
     orders, roles = distinct(())
     assert orders > 1 and roles > 1  # as in training
