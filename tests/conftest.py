@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
-import numpy as np
-import pytest
-import torch as th
-from gymnasium import spaces
-from pettingzoo.utils.env import ParallelEnv
-from stable_baselines3.common.callbacks import BaseCallback
+from sb3_rpmat.common.notices import quiet_gym
 
-import envs
-from envs.joint import JointEnv
-from sb3_rpmat.presets import ALGOS
+quiet_gym()  # Stable-Baselines3 imports gym when it is installed (the football extra): first without its notice
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import torch as th  # noqa: E402
+from gymnasium import spaces  # noqa: E402
+from pettingzoo.utils.env import ParallelEnv  # noqa: E402
+from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
+
+import envs  # noqa: E402
+from envs.joint import JointEnv  # noqa: E402
+from sb3_rpmat.presets import ALGOS  # noqa: E402
 
 #: every transformer preset (RPMAT, its ablations, MAT, PMAT)
 TRANSFORMER_PRESETS = [name for name, spec in ALGOS.items() if spec.algo.endswith(":RPMAT")]
