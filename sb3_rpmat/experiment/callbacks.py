@@ -103,8 +103,9 @@ class SaveLatest(BaseCallback):
             self.previous = None
 
 
-#: the arrays of ``evaluations.npz`` that :class:`SampledEvaluation` adds, by the greedy array they mirror
-SAMPLED_KEYS = {"results": "sampled_results", "ep_lengths": "sampled_ep_lengths", "successes": "sampled_successes"}
+#: the arrays of ``evaluations.npz`` that :class:`SampledEvaluation` adds (those of ``results``,
+#: ``ep_lengths`` and ``successes`` with sampled actions)
+SAMPLED_ARRAYS = ("sampled_results", "sampled_ep_lengths", "sampled_successes")
 
 
 class SampledEvaluation(BaseCallback):
@@ -120,13 +121,12 @@ class SampledEvaluation(BaseCallback):
     def __init__(self, eval_env: VecEnv, partial: Path, episodes: int) -> None:
         super().__init__()
         self.eval_env, self.partial, self.episodes = eval_env, Path(partial), episodes
-        self.history: dict[str, list[list[float]]] = {key: [] for key in SAMPLED_KEYS.values()}
+        self.history: dict[str, list[list[float]]] = {key: [] for key in SAMPLED_ARRAYS}
 
-    def restore(self, data: Any, keep: list[int]) -> None:
-        """Continue from an earlier part of the run: the rows ``keep`` of ``data`` (an ``evaluations.npz``)."""
-        for key in self.history:
-            if key in data.files and len(data[key]) == len(data["timesteps"]):
-                self.history[key] = [list(data[key][i]) for i in keep]
+    def restore(self, kept: dict[str, np.ndarray]) -> None:
+        """Continue from an earlier part of the run: its sampled arrays, cut to the evaluations kept."""
+        for key, rows in kept.items():
+            self.history[key] = [list(row) for row in rows]
 
     def _on_step(self) -> bool:
         successes: list[float] = []
@@ -139,10 +139,9 @@ class SampledEvaluation(BaseCallback):
                                            deterministic=False, return_episode_rewards=True, callback=on_step)
         self.history["sampled_results"].append(list(map(float, returns)))  # type: ignore[arg-type]
         self.history["sampled_ep_lengths"].append(list(map(float, lengths)))  # type: ignore[arg-type]
-        if successes:
-            self.history["sampled_successes"].append(successes)
         self.logger.record("eval/sampled_mean_reward", float(np.mean(returns)))
         if successes:
+            self.history["sampled_successes"].append(successes)
             self.logger.record("eval/sampled_success_rate", float(np.mean(successes)))
         if self.partial.is_file():  # EvalCallback's file of this evaluation, not yet published
             with np.load(self.partial) as data:
@@ -240,10 +239,10 @@ def _restore_evaluations(callback: RunEvalCallback, path: Path, up_to: int) -> N
         callback.evaluations_length = [list(data["ep_lengths"][i]) for i in keep]
         if "successes" in data.files:
             callback.evaluations_successes = [list(data["successes"][i]) for i in keep]
-        if callback.sampled is not None:
-            callback.sampled.restore(data, keep)
-        kept = {key: data[key][keep] for key in SAMPLED_KEYS.values()
+        kept = {key: data[key][keep] for key in SAMPLED_ARRAYS
                 if key in data.files and len(data[key]) == len(data["timesteps"])}
+    if callback.sampled is not None:
+        callback.sampled.restore(kept)
     if dropped:
         successes = {"successes": callback.evaluations_successes} if callback.evaluations_successes else {}
 

@@ -24,8 +24,8 @@ LAST_N = 5
 
 #: the scores a run can be read by, with their names in tables and axis labels
 METRICS = {"return": "return", "success": "success rate", "sampled": "success rate with sampled actions"}
-#: the ``evaluations.npz`` array each metric reads
-METRIC_KEYS = {"return": "results", "success": "successes", "sampled": "sampled_successes"}
+#: the ``evaluations.npz`` array each metric reads (not the env info keys of ``loading.METRIC_KEYS``)
+METRIC_ARRAYS = {"return": "results", "success": "successes", "sampled": "sampled_successes"}
 #: the metrics that are rates in [0, 1] (tables give the steps to a level for them)
 RATES = ("success", "sampled")
 
@@ -63,7 +63,7 @@ def load_run(path: Path, metric: str = "return") -> Run:
     path = Path(path)
     if metric not in METRICS:
         raise ValueError(f"metric must be one of {', '.join(METRICS)}, got {metric!r}")
-    key = METRIC_KEYS[metric]
+    key = METRIC_ARRAYS[metric]
     with np.load(path / "evaluations.npz") as data:
         if key not in data.files:
             why = "the env reports no win or score"
